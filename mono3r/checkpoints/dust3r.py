@@ -1,0 +1,142 @@
+"""Readers for DUSt3R checkpoints: the official ``.pth``, the Hugging Face folder, and ours.
+
+Deliberate handling of upstream's quirks (never ``strict=False``):
+- ``.pth`` files hold ``{'model': state_dict, 'args': Namespace(model="...")}``; the model
+  string is parsed, not evaluated. As upstream's ``load_model`` does, a model loaded this way
+  always runs with ``landscape_only=False`` and the plain patch embedding.
+- CroCo pre-training checkpoints lack ``dec_blocks2``: it is initialised from ``dec_blocks``.
+- DPT heads register ``scratch.layer_rn.k`` and ``scratch.layer{k+1}_rn`` for one conv; files
+  may carry either name or both (safetensors drops one).
+- The DPT widths (``feature_dim``, ``last_dim``, ``layer_dims``) are read off the tensor shapes,
+  since neither the model string nor ``config.json`` can express them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import torch
+
+from ..models.pairwise import PairwiseConfig, PairwiseNet
+from .errors import CheckpointError, safe_torch_load
+from .model_string import ModelStringError, parse_model_string
+from .state_dict import load_strict, read_ours, read_safetensors, save_ours
+
+# kwargs upstream accepts that have no effect on weights or inference.
+_IGNORED_KWARGS = {"mask_ratio", "norm_layer"}
+_FIELDS = set(PairwiseConfig.__dataclass_fields__)
+
+
+def config_from_kwargs(path, kwargs: dict, state: dict | None = None) -> PairwiseConfig:
+    kwargs = {k: v for k, v in kwargs.items() if k not in _IGNORED_KWARGS}
+    unknown = set(kwargs) - _FIELDS
+    if unknown:
+        raise CheckpointError(path, f"unknown model arguments: {sorted(unknown)}")
+    norm = {}
+    for k, v in kwargs.items():
+        if isinstance(v, list):
+            v = tuple(v)
+        if k in ("depth_mode", "conf_mode"):
+            v = tuple(float(x) if isinstance(x, (int, float)) and math.isinf(x) else x for x in v)
+        norm[k] = v
+    if state is not None and norm.get("head_type") == "dpt":
+        norm.update(dpt_widths_from_state(path, state))
+    try:
+        return PairwiseConfig(**norm)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(path, f"invalid model configuration: {e}") from None
+
+
+def dpt_widths_from_state(path, state: dict) -> dict:
+    p = "downstream_head1.dpt."
+    try:
+        layer_dims = tuple(int(state[f"{p}act_postprocess.{k}.0.weight"].shape[0]) for k in range(4))
+        feature_dim = int(state[f"{p}scratch.refinenet1.out_conv.weight"].shape[0])
+        last_dim = int(state[f"{p}head.4.weight"].shape[1])
+    except KeyError as e:
+        raise CheckpointError(path, f"DPT head weights missing: {e}") from None
+    return {"dpt_feature_dim": feature_dim, "dpt_last_dim": last_dim, "dpt_layer_dims": layer_dims}
+
+
+def _fill_dec_blocks2(state: dict) -> dict:
+    if any(k.startswith("dec_blocks2.") for k in state):
+        return state
+    state = dict(state)
+    for k in [k for k in state if k.startswith("dec_blocks.")]:
+        state["dec_blocks2." + k[len("dec_blocks."):]] = state[k]
+    return state
+
+
+def build_pairwise(path, cfg: PairwiseConfig, state: dict) -> PairwiseNet:
+    with torch.device("meta"):
+        net = PairwiseNet(cfg)
+    load_strict(path, net, _fill_dec_blocks2(state))
+    return net.eval()
+
+
+def read_official_pth(path) -> tuple[PairwiseConfig, dict]:
+    ckpt = safe_torch_load(path)
+    if "model" not in ckpt or "args" not in ckpt:
+        raise CheckpointError(path, f"expected keys 'model' and 'args' (official DUSt3R .pth), found {sorted(ckpt)[:8]}")
+    model_string = getattr(ckpt["args"], "model", None)
+    if not isinstance(model_string, str):
+        raise CheckpointError(path, "args.model (the model string) is missing")
+    try:
+        _, kwargs = parse_model_string(model_string)
+    except ModelStringError as e:
+        raise CheckpointError(path, str(e)) from None
+    kwargs.update(landscape_only=False, patch_embed_cls="PatchEmbedDust3R")
+    state = ckpt["model"]
+    return config_from_kwargs(path, kwargs, state), state
+
+
+def read_hf_folder(path) -> tuple[PairwiseConfig, dict]:
+    path = Path(path)
+    cfg_file, weights = path / "config.json", path / "model.safetensors"
+    for f in (cfg_file, weights):
+        if not f.is_file():
+            raise CheckpointError(path, f"Hugging Face folder lacks {f.name}")
+    try:
+        kwargs = json.loads(cfg_file.read_text())  # accepts the Infinity tokens the hub mixin writes
+    except json.JSONDecodeError as e:
+        raise CheckpointError(cfg_file, f"invalid JSON: {e}") from None
+    state, _ = read_safetensors(weights)
+    return config_from_kwargs(cfg_file, kwargs, state), state
+
+
+def detect_format(path) -> str:
+    """``'hf'``, ``'pth'``, ``'ours'`` or ``'moge'`` from the path and its contents."""
+    path = Path(path)
+    if path.is_dir():
+        return "hf"
+    if not path.exists():
+        raise CheckpointError(path, "no such file or directory")
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if head[:2] == b"PK" or head[:1] == b"\x80":
+        return "pth"
+    if len(head) == 8:
+        return "ours"
+    raise CheckpointError(path, "unrecognised checkpoint format (expected .pth, a HF folder or .safetensors)")
+
+
+def load_pairwise(path, device: str | torch.device = "cpu") -> PairwiseNet:
+    """Load a DUSt3R network from an official ``.pth``, a HF folder or our ``.safetensors``."""
+    fmt = detect_format(path)
+    if fmt == "hf":
+        cfg, state = read_hf_folder(path)
+    elif fmt == "pth":
+        cfg, state = read_official_pth(path)
+    else:
+        kind, config, state = read_ours(path)
+        if kind != "pairwise":
+            raise CheckpointError(path, f"this file holds a {kind!r} model, not a pairwise network")
+        cfg = config_from_kwargs(path, config)
+    return build_pairwise(path, cfg, state).to(device)
+
+
+def save_pairwise(net: PairwiseNet, path) -> Path:
+    """Write our format (safetensors + JSON config, atomically)."""
+    return save_ours(path, net, "pairwise", net.cfg.to_dict())

@@ -1,0 +1,127 @@
+"""Strict, explained state-dict loading shared by every checkpoint reader."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from .errors import CheckpointError
+
+OUR_FORMAT_KEY = "mono3r"
+
+
+def alias_groups(model: nn.Module) -> dict[str, str]:
+    """``alias name -> canonical name`` for parameters/buffers registered under several names."""
+    first: dict[int, str] = {}
+    aliases: dict[str, str] = {}
+    for name, t in list(model.named_parameters(remove_duplicate=False)) + list(model.named_buffers(remove_duplicate=False)):
+        key = id(t)
+        if key in first:
+            aliases[name] = first[key]
+        else:
+            first[key] = name
+    return aliases
+
+
+def _short(keys, n: int = 12) -> str:
+    keys = sorted(keys)
+    more = f" ... (+{len(keys) - n} more)" if len(keys) > n else ""
+    return ", ".join(keys[:n]) + more
+
+
+def load_strict(path, model: nn.Module, state: dict[str, torch.Tensor]) -> nn.Module:
+    """Load ``state`` into ``model`` (possibly on the meta device) or raise a CheckpointError that
+    names the file and every missing, unexpected or mis-shaped key. Aliased tensors may appear
+    under either name; when both appear they must be equal."""
+    state = dict(state)
+    aliases = alias_groups(model)
+    for alias, canon in aliases.items():
+        if alias in state and canon in state:
+            a, c = state[alias], state[canon]
+            if a.shape != c.shape or not torch.equal(a, c):
+                raise CheckpointError(path, f"{alias!r} and {canon!r} name one tensor but differ in the file")
+        elif alias in state:
+            state[canon] = state[alias]
+        elif canon in state:
+            state[alias] = state[canon]
+    expected = model.state_dict(keep_vars=True)
+    missing = set(expected) - set(state)
+    unexpected = set(state) - set(expected)
+    problems = []
+    if missing:
+        problems.append(f"missing keys: {_short(missing)}")
+    if unexpected:
+        problems.append(f"unexpected keys: {_short(unexpected)}")
+    bad = [
+        f"{k} (file {tuple(state[k].shape)}, model {tuple(v.shape)})"
+        for k, v in expected.items()
+        if k in state and tuple(state[k].shape) != tuple(v.shape)
+    ]
+    if bad:
+        problems.append(f"shape mismatch: {_short(bad)}")
+    if problems:
+        raise CheckpointError(path, "does not fit the architecture; " + "; ".join(problems))
+    for k, v in state.items():
+        if not isinstance(v, torch.Tensor):
+            raise CheckpointError(path, f"entry {k!r} is a {type(v).__name__}, not a tensor")
+    ref = expected
+    state = {k: (v.to(ref[k].dtype) if v.is_floating_point() else v) for k, v in state.items()}
+    model.load_state_dict(state, strict=True, assign=True)
+    return model
+
+
+def read_safetensors(path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """Tensors and header metadata of a ``.safetensors`` file."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(path, "no such file")
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        return load_file(str(path)), meta
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(path, f"not a readable safetensors file (truncated or corrupt?): {e}") from None
+
+
+def atomic_write(path, write) -> Path:
+    """Call ``write(tmp_path)`` then rename onto ``path``, so no half-written file is ever left."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def save_ours(path, model: nn.Module, kind: str, config: dict) -> Path:
+    """Our format: one ``.safetensors`` file, unique tensors only, with ``{"kind", "config"}``
+    JSON in the header metadata under ``"mono3r"``."""
+    aliases = alias_groups(model)
+    tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items() if k not in aliases}
+    meta = {OUR_FORMAT_KEY: json.dumps({"kind": kind, "format_version": 1, "config": config})}
+    return atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=meta))
+
+
+def read_ours(path) -> tuple[str, dict, dict[str, torch.Tensor]]:
+    tensors, meta = read_safetensors(path)
+    if OUR_FORMAT_KEY not in meta:
+        raise CheckpointError(path, "safetensors file without mono3r metadata (not our format)")
+    try:
+        info = json.loads(meta[OUR_FORMAT_KEY])
+        return info["kind"], info["config"], tensors
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise CheckpointError(path, f"malformed mono3r metadata: {e}") from None

@@ -1,0 +1,365 @@
+"""The pairwise branch: DUSt3R's asymmetric CroCo network (paper §3.1).
+
+Reads top to bottom: patch embedding -> ViT encoder (shared by both views) -> two decoders
+that advance in lockstep, each block attending to the other view's previous-layer tokens ->
+one head per view (``linear`` or ``dpt``) -> ``exp`` depth / confidence post-processing.
+
+Conventions
+- Images ``(B, 3, H, W)`` normalised to ``[-1, 1]``; ``H`` and ``W`` multiples of the patch size.
+- ``true_shape (B, 2)`` is each item's real ``(H, W)``. An item whose true shape is the
+  transpose of the tensor's is a portrait image stored landscape (DUSt3R training batches);
+  it is patchified transposed and its outputs are transposed back into the storage layout.
+- Pointmaps ``(B, H, W, 3)`` channels-last; both views' points are in view 1's camera frame.
+- Confidence ``1 + exp(c) >= 1``. The DPT feature (Mono3R's ``F_i``) is ``(B, C, H, W)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+
+from .layers import DecoderBlock, DPTCore, EncoderBlock, grid_positions, layer_norm, rope_table
+
+INF = math.inf
+
+
+@dataclass
+class PairwiseConfig:
+    """Constructor arguments; names follow DUSt3R's ``AsymmetricCroCo3DStereo`` kwargs."""
+
+    img_size: tuple[int, int] = (224, 224)
+    patch_size: int = 16
+    enc_embed_dim: int = 768
+    enc_depth: int = 12
+    enc_num_heads: int = 12
+    dec_embed_dim: int = 512
+    dec_depth: int = 8
+    dec_num_heads: int = 16
+    mlp_ratio: float = 4.0
+    norm_im2_in_dec: bool = True
+    pos_embed: str = "RoPE100"
+    head_type: str = "linear"
+    output_mode: str = "pts3d"
+    depth_mode: tuple = ("exp", -INF, INF)
+    conf_mode: tuple = ("exp", 1, INF)
+    freeze: str = "none"
+    landscape_only: bool = False
+    patch_embed_cls: str = "PatchEmbedDust3R"
+    # DPT internal widths: not expressible in upstream's model string or config.json.
+    dpt_feature_dim: int = 256
+    dpt_last_dim: int = 128
+    dpt_layer_dims: tuple[int, int, int, int] = (96, 192, 384, 768)
+
+    def __post_init__(self):
+        self.img_size = tuple(int(s) for s in (self.img_size if isinstance(self.img_size, (tuple, list)) else (self.img_size, self.img_size)))
+        self.depth_mode = tuple(self.depth_mode)
+        self.conf_mode = tuple(self.conf_mode)
+        self.dpt_layer_dims = tuple(self.dpt_layer_dims)
+        if not self.pos_embed.startswith("RoPE"):
+            raise ValueError(f"pos_embed={self.pos_embed!r}: only RoPE<freq> is supported (DUSt3R uses RoPE100)")
+        if self.head_type not in ("linear", "dpt"):
+            raise ValueError(f"head_type={self.head_type!r}: expected 'linear' or 'dpt'")
+        if self.output_mode != "pts3d":
+            raise ValueError(f"output_mode={self.output_mode!r}: only 'pts3d' is supported")
+        if self.head_type == "dpt" and self.dec_depth < 4:
+            raise ValueError("the DPT head needs dec_depth >= 4 (hooks at 0, L/2, 3L/4, L)")
+        for name, n, d in (("enc", self.enc_num_heads, self.enc_embed_dim), ("dec", self.dec_num_heads, self.dec_embed_dim)):
+            if d % n or (d // n) % 4:
+                raise ValueError(f"{name}_embed_dim {d} / {name}_num_heads {n} must give a head_dim divisible by 4")
+
+    @property
+    def rope_base(self) -> float:
+        return float(self.pos_embed[4:] or 100)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+@dataclass
+class PairwiseEncoding:
+    """Encoder output for a batch of images (computed once per image in multi-view runs).
+
+    tokens: ``(B, N, C_enc)`` after ``enc_norm``; positions: ``(B, N, 2)`` (row, col) int64;
+    true_shape: ``(B, 2)`` int; image_hw: the stored tensor's ``(H, W)``.
+    """
+
+    tokens: torch.Tensor
+    positions: torch.Tensor
+    true_shape: torch.Tensor
+    image_hw: tuple[int, int]
+
+    def __getitem__(self, idx) -> PairwiseEncoding:
+        return PairwiseEncoding(self.tokens[idx], self.positions[idx], self.true_shape[idx], self.image_hw)
+
+    @staticmethod
+    def cat(items: list[PairwiseEncoding]) -> PairwiseEncoding:
+        if len({e.image_hw for e in items}) != 1:
+            raise ValueError("cannot batch encodings of different image sizes")
+        return PairwiseEncoding(
+            torch.cat([e.tokens for e in items]),
+            torch.cat([e.positions for e in items]),
+            torch.cat([e.true_shape for e in items]),
+            items[0].image_hw,
+        )
+
+
+@dataclass
+class PairwiseOutput:
+    """pts1/pts2 ``(B, H, W, 3)`` in view 1's frame; conf ``(B, H, W)``; feat ``(B, C, H, W)`` or None."""
+
+    pts1: torch.Tensor
+    conf1: torch.Tensor
+    pts2: torch.Tensor
+    conf2: torch.Tensor
+    feat1: torch.Tensor | None = None
+    feat2: torch.Tensor | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def postprocess_depth(xyz: torch.Tensor, mode: tuple) -> torch.Tensor:
+    """Map raw ``(..., 3)`` to points; ``exp``: ``xyz / |xyz| * expm1(|xyz|)``."""
+    kind, vmin, vmax = mode
+    if kind == "linear":
+        return xyz if (vmin == -INF and vmax == INF) else xyz.clip(vmin, vmax)
+    d = xyz.norm(dim=-1, keepdim=True)
+    unit = xyz / d.clip(min=1e-8)
+    if kind == "square":
+        return unit * d.square()
+    if kind == "exp":
+        return unit * torch.expm1(d)
+    raise ValueError(f"unknown depth_mode {kind!r}")
+
+
+def postprocess_conf(c: torch.Tensor, mode: tuple) -> torch.Tensor:
+    """``exp``: ``vmin + exp(c)`` clipped at ``vmax``; ``sigmoid``: ``vmin + (vmax - vmin) * sigmoid(c)``."""
+    kind, vmin, vmax = mode
+    if kind == "exp":
+        return vmin + c.exp().clip(max=vmax - vmin)
+    if kind == "sigmoid":
+        return (vmax - vmin) * torch.sigmoid(c) + vmin
+    raise ValueError(f"unknown conf_mode {kind!r}")
+
+
+class PatchEmbed(nn.Module):
+    """Non-overlapping ``patch x patch`` conv; returns tokens ``(B, N, C)`` and positions ``(B, N, 2)``."""
+
+    def __init__(self, patch_size: int, dim: int):
+        super().__init__()
+        self.patch_size = patch_size
+        self.proj = nn.Conv2d(3, dim, patch_size, stride=patch_size)
+
+    def forward(self, img: torch.Tensor, transposed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        b, _, h, w = img.shape
+        p = self.patch_size
+        if h % p or w % p:
+            raise ValueError(f"image size {h}x{w} is not a multiple of the patch size {p}")
+        gh, gw = h // p, w // p
+        if not transposed.any():
+            tokens = self.proj(img).flatten(2).transpose(1, 2)
+            return tokens, grid_positions(b, gh, gw, img.device)
+        # Portrait images stored landscape: patchify in their true orientation.
+        tokens = img.new_empty(b, gh * gw, self.proj.out_channels)
+        pos = torch.empty(b, gh * gw, 2, dtype=torch.long, device=img.device)
+        keep = ~transposed
+        if keep.any():
+            tokens[keep] = self.proj(img[keep]).flatten(2).transpose(1, 2)
+            pos[keep] = grid_positions(int(keep.sum()), gh, gw, img.device)
+        tokens[transposed] = self.proj(img[transposed].transpose(-1, -2)).flatten(2).transpose(1, 2)
+        pos[transposed] = grid_positions(int(transposed.sum()), gw, gh, img.device)
+        return tokens, pos
+
+
+class LinearHead(nn.Module):
+    """Per-token linear map to ``4 * p * p`` values, pixel-shuffled to ``(B, 4, H, W)``."""
+
+    def __init__(self, dim: int, patch_size: int, num_channels: int = 4):
+        super().__init__()
+        self.patch_size = patch_size
+        self.proj = nn.Linear(dim, num_channels * patch_size**2)
+
+    def forward(self, tokens: list[torch.Tensor], image_hw: tuple[int, int]) -> tuple[torch.Tensor, None]:
+        x = self.proj(tokens[-1])
+        p = self.patch_size
+        b = x.shape[0]
+        x = x.transpose(-1, -2).reshape(b, -1, image_hw[0] // p, image_hw[1] // p)
+        return nn.functional.pixel_shuffle(x, p), None
+
+
+class DPTHead(nn.Module):
+    """DPT over decoder layers ``[0, L/2, 3L/4, L]`` of the token list (entry 0: encoder output)."""
+
+    def __init__(self, cfg: PairwiseConfig):
+        super().__init__()
+        depth = cfg.dec_depth
+        self.hooks = [0, depth * 2 // 4, depth * 3 // 4, depth]
+        dec = cfg.dec_embed_dim
+        self.dpt = DPTCore(
+            dim_tokens=[cfg.enc_embed_dim, dec, dec, dec],
+            num_channels=4,
+            patch_size=cfg.patch_size,
+            feature_dim=cfg.dpt_feature_dim,
+            last_dim=cfg.dpt_last_dim,
+            layer_dims=cfg.dpt_layer_dims,
+        )
+
+    def forward(self, tokens: list[torch.Tensor], image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.dpt([tokens[k] for k in self.hooks], image_hw)
+
+
+class PairwiseNet(nn.Module):
+    """DUSt3R network. ``encode`` once per image, ``decode`` per pair, or ``forward`` for both."""
+
+    def __init__(self, cfg: PairwiseConfig | None = None, **kwargs):
+        super().__init__()
+        cfg = cfg or PairwiseConfig(**kwargs)
+        self.cfg = cfg
+        # Never used at inference, but released checkpoints carry it; kept so keys match.
+        self.mask_token = nn.Parameter(torch.zeros(1, 1, cfg.dec_embed_dim))
+        self.patch_embed = PatchEmbed(cfg.patch_size, cfg.enc_embed_dim)
+        self.enc_blocks = nn.ModuleList(
+            [EncoderBlock(cfg.enc_embed_dim, cfg.enc_num_heads, cfg.mlp_ratio) for _ in range(cfg.enc_depth)]
+        )
+        self.enc_norm = layer_norm(cfg.enc_embed_dim)
+        self.decoder_embed = nn.Linear(cfg.enc_embed_dim, cfg.dec_embed_dim)
+        self.dec_blocks = self._decoder(cfg)
+        self.dec_norm = layer_norm(cfg.dec_embed_dim)
+        self.dec_blocks2 = self._decoder(cfg)
+        self.downstream_head1 = self._head(cfg)
+        self.downstream_head2 = self._head(cfg)
+
+    @staticmethod
+    def _decoder(cfg: PairwiseConfig) -> nn.ModuleList:
+        return nn.ModuleList(
+            [
+                DecoderBlock(cfg.dec_embed_dim, cfg.dec_num_heads, cfg.mlp_ratio, cfg.norm_im2_in_dec)
+                for _ in range(cfg.dec_depth)
+            ]
+        )
+
+    @staticmethod
+    def _head(cfg: PairwiseConfig) -> nn.Module:
+        if cfg.head_type == "linear":
+            return LinearHead(cfg.dec_embed_dim, cfg.patch_size)
+        return DPTHead(cfg)
+
+    # ------------------------------------------------------------------ encoder
+    def encode(self, img: torch.Tensor, true_shape: torch.Tensor | None = None) -> PairwiseEncoding:
+        """Encode images ``(B, 3, H, W)`` in ``[-1, 1]``."""
+        b, _, h, w = img.shape
+        if true_shape is None:
+            true_shape = torch.tensor([[h, w]], device=img.device).expand(b, 2)
+        true_shape = torch.as_tensor(true_shape, device=img.device).reshape(b, 2)
+        transposed = self._transposed(true_shape, h, w)
+        x, pos = self.patch_embed(img, transposed)
+        rope = rope_table(pos, self.cfg.enc_embed_dim // self.cfg.enc_num_heads, self.cfg.rope_base)
+        for blk in self.enc_blocks:
+            x = blk(x, rope)
+        return PairwiseEncoding(self.enc_norm(x), pos, true_shape, (h, w))
+
+    @staticmethod
+    def _transposed(true_shape: torch.Tensor, h: int, w: int) -> torch.Tensor:
+        as_stored = (true_shape[:, 0] == h) & (true_shape[:, 1] == w)
+        flipped = (true_shape[:, 0] == w) & (true_shape[:, 1] == h) & ~as_stored
+        if not bool((as_stored | flipped).all()):
+            raise ValueError(f"true_shape {true_shape.tolist()} matches neither {h}x{w} nor its transpose")
+        return flipped
+
+    # ------------------------------------------------------------------ decoder
+    def decode_tokens(
+        self, enc1: PairwiseEncoding, enc2: PairwiseEncoding
+    ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """Token lists the heads read: ``[enc_out, block_0, ..., dec_norm(block_{L-1})]`` per view."""
+        hd = self.cfg.dec_embed_dim // self.cfg.dec_num_heads
+        r1 = rope_table(enc1.positions, hd, self.cfg.rope_base)
+        r2 = rope_table(enc2.positions, hd, self.cfg.rope_base)
+        f1, f2 = self.decoder_embed(enc1.tokens), self.decoder_embed(enc2.tokens)
+        out1, out2 = [enc1.tokens], [enc2.tokens]
+        for blk1, blk2 in zip(self.dec_blocks, self.dec_blocks2):
+            # Lockstep: both blocks read the other view's tokens from the previous layer.
+            f1, f2 = blk1(f1, f2, r1, r2), blk2(f2, f1, r2, r1)
+            out1.append(f1)
+            out2.append(f2)
+        out1[-1] = self.dec_norm(out1[-1])
+        out2[-1] = self.dec_norm(out2[-1])
+        return out1, out2
+
+    def _run_head(self, head: nn.Module, tokens: list[torch.Tensor], enc: PairwiseEncoding):
+        """Head per orientation group; results in storage layout ``(B, H, W, ...)``."""
+        h, w = enc.image_hw
+        with torch.autocast(device_type=tokens[0].device.type, enabled=False):
+            tokens = [t.float() for t in tokens]
+            transposed = self._transposed(enc.true_shape, h, w)
+            if not transposed.any():
+                raw, feat = head(tokens, (h, w))
+                return raw.permute(0, 2, 3, 1), feat
+            b = tokens[0].shape[0]
+            raw = feat = None
+            for group, size in ((~transposed, (h, w)), (transposed, (w, h))):
+                if not group.any():
+                    continue
+                r, f = head([t[group] for t in tokens], size)
+                r = r.permute(0, 2, 3, 1)
+                if size != (h, w):
+                    r, f = r.transpose(1, 2), (f.transpose(-1, -2) if f is not None else None)
+                if raw is None:
+                    raw = r.new_empty(b, *r.shape[1:])
+                    feat = f.new_empty(b, *f.shape[1:]) if f is not None else None
+                raw[group] = r
+                if f is not None:
+                    feat[group] = f
+            return raw, feat
+
+    def decode(self, enc1: PairwiseEncoding, enc2: PairwiseEncoding) -> PairwiseOutput:
+        """Decode pairs from their encodings (row ``b`` of ``enc1`` pairs with row ``b`` of ``enc2``)."""
+        tok1, tok2 = self.decode_tokens(enc1, enc2)
+        raw1, feat1 = self._run_head(self.downstream_head1, tok1, enc1)
+        raw2, feat2 = self._run_head(self.downstream_head2, tok2, enc2)
+        dm, cm = self.cfg.depth_mode, self.cfg.conf_mode
+        return PairwiseOutput(
+            pts1=postprocess_depth(raw1[..., :3], dm),
+            conf1=postprocess_conf(raw1[..., 3], cm),
+            pts2=postprocess_depth(raw2[..., :3], dm),
+            conf2=postprocess_conf(raw2[..., 3], cm),
+            feat1=feat1,
+            feat2=feat2,
+        )
+
+    def encode_pair(
+        self,
+        img1: torch.Tensor,
+        img2: torch.Tensor,
+        true_shape1: torch.Tensor | None = None,
+        true_shape2: torch.Tensor | None = None,
+    ) -> tuple[PairwiseEncoding, PairwiseEncoding]:
+        """Both views; one encoder pass when the tensors share a shape."""
+        if img1.shape[-2:] != img2.shape[-2:]:
+            return self.encode(img1, true_shape1), self.encode(img2, true_shape2)
+        b = img1.shape[0]
+        ts = None
+        if true_shape1 is not None or true_shape2 is not None:
+            h, w = img1.shape[-2:]
+            default = torch.tensor([[h, w]], device=img1.device).expand(b, 2)
+            ts = torch.cat([
+                torch.as_tensor(true_shape1 if true_shape1 is not None else default, device=img1.device).reshape(b, 2),
+                torch.as_tensor(true_shape2 if true_shape2 is not None else default, device=img1.device).reshape(b, 2),
+            ])
+        enc = self.encode(torch.cat([img1, img2]), ts)
+        return enc[:b], enc[b:]
+
+    def forward(
+        self,
+        img1: torch.Tensor,
+        img2: torch.Tensor,
+        true_shape1: torch.Tensor | None = None,
+        true_shape2: torch.Tensor | None = None,
+    ) -> PairwiseOutput:
+        """Images ``(B, 3, H, W)`` in ``[-1, 1]``; see the module docstring for conventions."""
+        return self.decode(*self.encode_pair(img1, img2, true_shape1, true_shape2))
+
+    def num_parameters(self) -> int:
+        """Unique parameters (aliased DPT convs counted once)."""
+        return sum(p.numel() for p in self.parameters())
