@@ -125,7 +125,8 @@ def postprocess_depth(xyz: torch.Tensor, mode: tuple) -> torch.Tensor:
     kind, vmin, vmax = mode
     if kind == "linear":
         return xyz if (vmin == -INF and vmax == INF) else xyz.clip(vmin, vmax)
-    d = xyz.norm(dim=-1, keepdim=True)
+    # Explicit sum of squares: a strided channels-last vector_norm is ~10x slower on CPU.
+    d = xyz.square().sum(dim=-1, keepdim=True).sqrt()
     unit = xyz / d.clip(min=1e-8)
     if kind == "square":
         return unit * d.square()

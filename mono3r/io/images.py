@@ -1,0 +1,151 @@
+"""Image loading: the one place photos become network inputs.
+
+Reproduces DUSt3R's ``load_images`` preprocessing exactly:
+- EXIF orientation is applied first, then the image becomes RGB (alpha dropped without
+  compositing, grayscale replicated; 16-bit images are scaled to 8 bits first).
+- ``size == 224``: the *short* side is resized to 224, then a centred 224x224 crop.
+- other sizes: the *long* side is resized to ``size``, then a centred crop to multiples of
+  ``patch_size``; a square result becomes 4:3 landscape unless ``square_ok``.
+- LANCZOS when shrinking, BICUBIC when enlarging. Output ``img`` is ``(1, 3, H, W)`` in
+  ``[-1, 1]``; ``true_shape`` is ``(1, 2)`` int32 ``[H, W]``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import PIL.Image
+import PIL.ImageOps
+import torch
+
+IMAGE_EXTENSIONS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+
+
+class ImageLoadError(ValueError):
+    pass
+
+
+@dataclass
+class View:
+    """One preprocessed image. Also readable as a dict (``view['img']``) like upstream's views."""
+
+    img: torch.Tensor  # (1, 3, H, W) float32 in [-1, 1]
+    true_shape: torch.Tensor  # (1, 2) int32 [H, W]
+    idx: int
+    instance: str
+    name: str  # source file name
+    original_hw: tuple[int, int]  # after EXIF orientation, before resizing
+
+    def __getitem__(self, key: str):
+        return getattr(self, key)
+
+    def keys(self):
+        return ("img", "true_shape", "idx", "instance", "name", "original_hw")
+
+    @property
+    def rgb(self) -> np.ndarray:
+        """``(H, W, 3)`` uint8 colours of the network input."""
+        x = ((self.img[0].permute(1, 2, 0) + 1) * 127.5).round().clamp(0, 255)
+        return x.to(torch.uint8).cpu().numpy()
+
+
+def open_rgb(path: str | Path) -> PIL.Image.Image:
+    """Open an image file as 8-bit RGB with EXIF orientation applied; clear error on failure."""
+    path = Path(path)
+    if not path.is_file():
+        raise ImageLoadError(f"{path}: no such image file")
+    if path.stat().st_size == 0:
+        raise ImageLoadError(f"{path}: file is empty, expected an image")
+    try:
+        with PIL.Image.open(path) as im:
+            im.load()
+            im = PIL.ImageOps.exif_transpose(im)
+    except (PIL.UnidentifiedImageError, OSError, SyntaxError) as e:
+        raise ImageLoadError(f"{path}: cannot read as an image ({e})") from None
+    if im.width == 0 or im.height == 0:
+        raise ImageLoadError(f"{path}: image has zero size")
+    if im.mode in ("I;16", "I;16B", "I;16L", "I"):
+        a = np.asarray(im, dtype=np.float64)
+        im = PIL.Image.fromarray(np.clip(a / 257.0 + 0.5, 0, 255).astype(np.uint8))
+    elif im.mode == "F":
+        a = np.asarray(im, dtype=np.float64)
+        im = PIL.Image.fromarray(np.clip(a * 255.0 + 0.5, 0, 255).astype(np.uint8))
+    return im.convert("RGB")
+
+
+def _resize_long_side(img: PIL.Image.Image, long_side: int) -> PIL.Image.Image:
+    current = max(img.size)
+    interp = PIL.Image.LANCZOS if current > long_side else PIL.Image.BICUBIC
+    new_size = tuple(int(round(s * long_side / current)) for s in img.size)
+    return img.resize(new_size, interp)
+
+
+def preprocess(img: PIL.Image.Image, size: int, square_ok: bool = False, patch_size: int = 16) -> PIL.Image.Image:
+    """Resize and centre-crop an RGB PIL image as described in the module docstring."""
+    w1, h1 = img.size
+    if size == 224:
+        img = _resize_long_side(img, round(size * max(w1 / h1, h1 / w1)))
+    else:
+        img = _resize_long_side(img, size)
+    w, h = img.size
+    cx, cy = w // 2, h // 2
+    if size == 224:
+        half = min(cx, cy)
+        return img.crop((cx - half, cy - half, cx + half, cy + half))
+    halfw = ((2 * cx) // patch_size) * patch_size / 2
+    halfh = ((2 * cy) // patch_size) * patch_size / 2
+    if not square_ok and w == h:
+        halfh = 3 * halfw / 4
+    return img.crop((cx - halfw, cy - halfh, cx + halfw, cy + halfh))
+
+
+def to_tensor(img: PIL.Image.Image) -> torch.Tensor:
+    """RGB PIL image -> ``(1, 3, H, W)`` float32 in ``[-1, 1]``."""
+    a = torch.from_numpy(np.asarray(img, dtype=np.uint8).copy()).permute(2, 0, 1).float()
+    return ((a / 255.0 - 0.5) / 0.5)[None]
+
+
+def list_images(inputs: str | Path | Iterable[str | Path]) -> list[Path]:
+    """Expand a folder (sorted, image extensions only) or a list of files/folders."""
+    items = [inputs] if isinstance(inputs, (str, Path)) else list(inputs)
+    paths: list[Path] = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_EXTENSIONS)
+            if not found:
+                raise ImageLoadError(f"{p}: folder contains no images ({', '.join(sorted(IMAGE_EXTENSIONS))})")
+            paths.extend(found)
+        else:
+            paths.append(p)
+    return paths
+
+
+def load_images(
+    inputs: str | Path | Iterable[str | Path],
+    size: int = 224,
+    square_ok: bool = False,
+    patch_size: int = 16,
+) -> list[View]:
+    """Load and preprocess images (a folder, or a list of files) for the pairwise network."""
+    if size <= 0 or size % patch_size:
+        raise ValueError(f"size={size}: expected a positive multiple of patch_size={patch_size}")
+    views = []
+    for idx, path in enumerate(list_images(inputs)):
+        im = open_rgb(path)
+        out = preprocess(im, size, square_ok, patch_size)
+        img = to_tensor(out)
+        views.append(
+            View(
+                img=img,
+                true_shape=torch.tensor([img.shape[-2:]], dtype=torch.int32),
+                idx=idx,
+                instance=str(idx),
+                name=path.name,
+                original_hw=(im.height, im.width),
+            )
+        )
+    return views
