@@ -38,7 +38,7 @@ def main():
         for mode in ("fp32", "bf16"):
             ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if mode == "bf16" else contextlib.nullcontext
 
-            def run(ctx=ctx):
+            def run(ctx=ctx, net=net, x1=x1, x2=x2):
                 with torch.inference_mode(), ctx():
                     return net(x1, x2)
 
@@ -56,7 +56,6 @@ def main():
             f"{'':46s} bf16 vs fp32: pts1 {rel_err(a.pts1, b.pts1):.2e}  pts2 {rel_err(a.pts2, b.pts2):.2e}  "
             f"conf1 {rel_err(a.conf1, b.conf1):.2e} (max|diff|/max|fp32|)"
         )
-        del net
 
 
 if __name__ == "__main__":

@@ -94,7 +94,7 @@ def test_outputs_and_intermediates(model, source):
             assert_close_rel(ours, V[f"{case}/{key}"], name=f"{model}/{case}/{key}")
             checked += 1
 
-        def split(name, idx=None):
+        def split(name, idx=None, calls=calls, b=b):
             seq = [c if idx is None else c[idx] for c in calls[name]]
             full = torch.cat(seq)
             return {1: full[:b], 2: full[b:]}
@@ -134,7 +134,7 @@ def test_outputs_and_intermediates(model, source):
             stored = [k for k in V if k.startswith(pre)]
             assert stored, f"no intermediates for {pre}"
             for key in stored:
-                name = key[len(pre):]
+                name = key[len(pre) :]
                 assert name in mine, f"intermediate {name} not produced"
                 if V[key].dtype == torch.int64:
                     assert torch.equal(mine[name], V[key]), key

@@ -8,4 +8,9 @@ from .model_string import ModelStringError, parse_model_string
 __all__ = [
     "CheckpointError",
     "CheckpointInfo",
-    "inspect_checkpoint", "ModelStringError", "load_pairwise", "parse_model_string", "save_pairwise"]
+    "inspect_checkpoint",
+    "ModelStringError",
+    "load_pairwise",
+    "parse_model_string",
+    "save_pairwise",
+]

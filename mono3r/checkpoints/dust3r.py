@@ -65,7 +65,7 @@ def _fill_dec_blocks2(state: dict) -> dict:
         return state
     state = dict(state)
     for k in [k for k in state if k.startswith("dec_blocks.")]:
-        state["dec_blocks2." + k[len("dec_blocks."):]] = state[k]
+        state["dec_blocks2." + k[len("dec_blocks.") :]] = state[k]
     return state
 
 
@@ -79,7 +79,9 @@ def build_pairwise(path, cfg: PairwiseConfig, state: dict) -> PairwiseNet:
 def read_official_pth(path) -> tuple[PairwiseConfig, dict]:
     ckpt = safe_torch_load(path)
     if "model" not in ckpt or "args" not in ckpt:
-        raise CheckpointError(path, f"expected keys 'model' and 'args' (official DUSt3R .pth), found {sorted(ckpt)[:8]}")
+        raise CheckpointError(
+            path, f"expected keys 'model' and 'args' (official DUSt3R .pth), found {sorted(ckpt)[:8]}"
+        )
     model_string = getattr(ckpt["args"], "model", None)
     if not isinstance(model_string, str):
         raise CheckpointError(path, "args.model (the model string) is missing")

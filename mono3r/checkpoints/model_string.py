@@ -30,7 +30,9 @@ def _literal(node: ast.AST, text: str):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ModelStringError(f"cannot negate {value!r} in model string {text!r}")
         return -value
-    raise ModelStringError(f"model string {text!r}: only literal keyword values are allowed, found {ast.dump(node)[:80]}")
+    raise ModelStringError(
+        f"model string {text!r}: only literal keyword values are allowed, found {ast.dump(node)[:80]}"
+    )
 
 
 def parse_model_string(text: str) -> tuple[str, dict]:

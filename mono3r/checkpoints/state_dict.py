@@ -21,7 +21,9 @@ def alias_groups(model: nn.Module) -> dict[str, str]:
     """``alias name -> canonical name`` for parameters/buffers registered under several names."""
     first: dict[int, str] = {}
     aliases: dict[str, str] = {}
-    for name, t in list(model.named_parameters(remove_duplicate=False)) + list(model.named_buffers(remove_duplicate=False)):
+    for name, t in list(model.named_parameters(remove_duplicate=False)) + list(
+        model.named_buffers(remove_duplicate=False)
+    ):
         key = id(t)
         if key in first:
             aliases[name] = first[key]

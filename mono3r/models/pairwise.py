@@ -54,7 +54,10 @@ class PairwiseConfig:
     dpt_layer_dims: tuple[int, int, int, int] = (96, 192, 384, 768)
 
     def __post_init__(self):
-        self.img_size = tuple(int(s) for s in (self.img_size if isinstance(self.img_size, (tuple, list)) else (self.img_size, self.img_size)))
+        self.img_size = tuple(
+            int(s)
+            for s in (self.img_size if isinstance(self.img_size, (tuple, list)) else (self.img_size, self.img_size))
+        )
         self.depth_mode = tuple(self.depth_mode)
         self.conf_mode = tuple(self.conf_mode)
         self.dpt_layer_dims = tuple(self.dpt_layer_dims)
@@ -66,7 +69,10 @@ class PairwiseConfig:
             raise ValueError(f"output_mode={self.output_mode!r}: only 'pts3d' is supported")
         if self.head_type == "dpt" and self.dec_depth < 4:
             raise ValueError("the DPT head needs dec_depth >= 4 (hooks at 0, L/2, 3L/4, L)")
-        for name, n, d in (("enc", self.enc_num_heads, self.enc_embed_dim), ("dec", self.dec_num_heads, self.dec_embed_dim)):
+        for name, n, d in (
+            ("enc", self.enc_num_heads, self.enc_embed_dim),
+            ("dec", self.dec_num_heads, self.dec_embed_dim),
+        ):
             if d % n or (d // n) % 4:
                 raise ValueError(f"{name}_embed_dim {d} / {name}_num_heads {n} must give a head_dim divisible by 4")
 
@@ -344,10 +350,16 @@ class PairwiseNet(nn.Module):
         if true_shape1 is not None or true_shape2 is not None:
             h, w = img1.shape[-2:]
             default = torch.tensor([[h, w]], device=img1.device).expand(b, 2)
-            ts = torch.cat([
-                torch.as_tensor(true_shape1 if true_shape1 is not None else default, device=img1.device).reshape(b, 2),
-                torch.as_tensor(true_shape2 if true_shape2 is not None else default, device=img1.device).reshape(b, 2),
-            ])
+            ts = torch.cat(
+                [
+                    torch.as_tensor(true_shape1 if true_shape1 is not None else default, device=img1.device).reshape(
+                        b, 2
+                    ),
+                    torch.as_tensor(true_shape2 if true_shape2 is not None else default, device=img1.device).reshape(
+                        b, 2
+                    ),
+                ]
+            )
         enc = self.encode(torch.cat([img1, img2]), ts)
         return enc[:b], enc[b:]
 

@@ -96,9 +96,7 @@ class DPTCore(nn.Module):
             ]
         )
 
-    def forward(
-        self, tokens: Sequence[torch.Tensor], image_hw: tuple[int, int]
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, tokens: Sequence[torch.Tensor], image_hw: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns ``(raw (B, num_channels, H, W), feature (B, last_dim, H, W))``."""
         gh, gw = image_hw[0] // self.patch_size, image_hw[1] // self.patch_size
         maps = []
