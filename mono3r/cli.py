@@ -10,13 +10,13 @@ def _cmd_info(args) -> int:
     from .checkpoints import inspect_checkpoint
 
     info = inspect_checkpoint(args.checkpoint)
-    print(f"file:         {args.checkpoint}")
-    print(f"format:       {info.format}")
-    print(f"model:        {info.kind}")
-    print(f"architecture: {info.architecture}")
-    print(f"parameters:   {info.num_parameters:,}")
+    print(f"file:             {args.checkpoint}")
+    print(f"format:           {info.format}")
+    print(f"model:            {info.kind}")
+    print(f"architecture:     {info.architecture}")
+    print(f"parameters:       {info.num_parameters:,}")
     for k, v in info.details.items():
-        print(f"{k + ':':<14}{v}")
+        print(f"{k + ':':<18}{v}")
     return 0
 
 

@@ -4,13 +4,16 @@ from .dust3r import load_pairwise, save_pairwise
 from .errors import CheckpointError
 from .inspect import CheckpointInfo, inspect_checkpoint
 from .model_string import ModelStringError, parse_model_string
+from .moge import load_monocular, save_monocular
 
 __all__ = [
     "CheckpointError",
     "CheckpointInfo",
-    "inspect_checkpoint",
     "ModelStringError",
+    "inspect_checkpoint",
+    "load_monocular",
     "load_pairwise",
     "parse_model_string",
+    "save_monocular",
     "save_pairwise",
 ]

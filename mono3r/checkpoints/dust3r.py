@@ -76,8 +76,8 @@ def build_pairwise(path, cfg: PairwiseConfig, state: dict) -> PairwiseNet:
     return net.eval()
 
 
-def read_official_pth(path) -> tuple[PairwiseConfig, dict]:
-    ckpt = safe_torch_load(path)
+def read_official_pth(path, ckpt: dict | None = None) -> tuple[PairwiseConfig, dict]:
+    ckpt = safe_torch_load(path) if ckpt is None else ckpt
     if "model" not in ckpt or "args" not in ckpt:
         raise CheckpointError(
             path, f"expected keys 'model' and 'args' (official DUSt3R .pth), found {sorted(ckpt)[:8]}"

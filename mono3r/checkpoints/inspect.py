@@ -4,7 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from .dust3r import detect_format, load_pairwise
+from .dust3r import build_pairwise, config_from_kwargs, detect_format, read_hf_folder, read_official_pth
+from .errors import safe_torch_load
+from .moge import build_monocular, read_moge_pt
+from .state_dict import read_ours
 
 
 @dataclass
@@ -16,16 +19,7 @@ class CheckpointInfo:
     details: dict = field(default_factory=dict)
 
 
-FORMAT_NAMES = {
-    "pth": "official DUSt3R .pth (torch zip, weights_only)",
-    "hf": "Hugging Face folder (config.json + model.safetensors)",
-    "ours": "mono3r safetensors + JSON config",
-}
-
-
-def inspect_checkpoint(path) -> CheckpointInfo:
-    fmt = detect_format(path)
-    net = load_pairwise(path)
+def _describe_pairwise(fmt: str, net) -> CheckpointInfo:
     c = net.cfg
     arch = (
         f"DUSt3R: ViT encoder {c.enc_embed_dim}x{c.enc_depth} ({c.enc_num_heads} heads), "
@@ -35,4 +29,41 @@ def inspect_checkpoint(path) -> CheckpointInfo:
     details = {"img_size": f"{c.img_size[0]}x{c.img_size[1]}"}
     if c.head_type == "dpt":
         details["dpt widths"] = f"feature {c.dpt_feature_dim}, last {c.dpt_last_dim}, layers {list(c.dpt_layer_dims)}"
-    return CheckpointInfo(FORMAT_NAMES[fmt], "pairwise", arch, net.num_parameters(), details)
+    return CheckpointInfo(fmt, "pairwise (DUSt3R)", arch, net.num_parameters(), details)
+
+
+def _describe_monocular(fmt: str, model) -> CheckpointInfo:
+    bb = model.backbone if model.version == 1 else model.encoder.backbone
+    b = bb.cfg
+    arch = f"MoGe v{model.version}: DINOv2 {b.embed_dim}x{b.depth} ({b.num_heads} heads, patch {b.patch_size})"
+    details = {"num_tokens_range": list(model.num_tokens_range)}
+    if model.version == 2:
+        details["heads"] = ", ".join(
+            h for h in ("points_head", "mask_head", "normal_head", "scale_head") if hasattr(model, h)
+        )
+    return CheckpointInfo(fmt, "monocular (MoGe)", arch, sum(p.numel() for p in model.parameters()), details)
+
+
+def inspect_checkpoint(path) -> CheckpointInfo:
+    fmt = detect_format(path)
+    if fmt == "hf":
+        cfg, state = read_hf_folder(path)
+        return _describe_pairwise(
+            "Hugging Face folder (config.json + model.safetensors)", build_pairwise(path, cfg, state)
+        )
+    if fmt == "pth":
+        ckpt = safe_torch_load(path)
+        if "model_config" in ckpt:
+            version, config, state = read_moge_pt(path, ckpt)
+            return _describe_monocular(
+                "MoGe model.pt (torch zip, weights_only)", build_monocular(path, version, config, state)
+            )
+        cfg, state = read_official_pth(path, ckpt)
+        return _describe_pairwise("official DUSt3R .pth (torch zip, weights_only)", build_pairwise(path, cfg, state))
+    kind, config, state = read_ours(path)
+    fmt_name = f"mono3r safetensors + JSON config ({kind})"
+    if kind == "pairwise":
+        return _describe_pairwise(fmt_name, build_pairwise(path, config_from_kwargs(path, config), state))
+    if kind == "monocular":
+        return _describe_monocular(fmt_name, build_monocular(path, config["version"], config["model_config"], state))
+    return CheckpointInfo(fmt_name, kind, kind, sum(t.numel() for t in state.values()), {})

@@ -1,0 +1,11 @@
+"""Geometry: cameras, projections, Sim(3) alignment, focal recovery. Conventions in camera.py."""
+
+from .camera import depth_to_points_normalized, intrinsics_from_focal_center, normalized_view_plane_uv
+from .focal import recover_focal_shift
+
+__all__ = [
+    "depth_to_points_normalized",
+    "intrinsics_from_focal_center",
+    "normalized_view_plane_uv",
+    "recover_focal_shift",
+]
