@@ -2,10 +2,13 @@
 
 from .camera import depth_to_points_normalized, intrinsics_from_focal_center, normalized_view_plane_uv
 from .focal import recover_focal_shift
+from .sim3 import Sim3, umeyama
 
 __all__ = [
     "depth_to_points_normalized",
     "intrinsics_from_focal_center",
     "normalized_view_plane_uv",
     "recover_focal_shift",
+    "Sim3",
+    "umeyama",
 ]

@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from .layers import DecoderBlock, DPTCore, EncoderBlock, grid_positions, layer_norm, rope_table
+from .layers.patch_embed import PatchEmbed
 
 INF = math.inf
 
@@ -97,19 +98,33 @@ class PairwiseEncoding:
     positions: torch.Tensor
     true_shape: torch.Tensor
     image_hw: tuple[int, int]
+    transposed: torch.Tensor | None = None  # (B,) bool: portrait stored landscape; None: none are
 
     def __getitem__(self, idx) -> PairwiseEncoding:
-        return PairwiseEncoding(self.tokens[idx], self.positions[idx], self.true_shape[idx], self.image_hw)
+        tr = None if self.transposed is None else self.transposed[idx]
+        return PairwiseEncoding(self.tokens[idx], self.positions[idx], self.true_shape[idx], self.image_hw, tr)
 
     @staticmethod
     def cat(items: list[PairwiseEncoding]) -> PairwiseEncoding:
         if len({e.image_hw for e in items}) != 1:
             raise ValueError("cannot batch encodings of different image sizes")
+        if all(e.transposed is None for e in items):
+            tr = None
+        else:
+            tr = torch.cat(
+                [
+                    e.transposed
+                    if e.transposed is not None
+                    else e.true_shape.new_zeros(len(e.true_shape), dtype=torch.bool)
+                    for e in items
+                ]
+            )
         return PairwiseEncoding(
             torch.cat([e.tokens for e in items]),
             torch.cat([e.positions for e in items]),
             torch.cat([e.true_shape for e in items]),
             items[0].image_hw,
+            tr,
         )
 
 
@@ -151,21 +166,17 @@ def postprocess_conf(c: torch.Tensor, mode: tuple) -> torch.Tensor:
     raise ValueError(f"unknown conf_mode {kind!r}")
 
 
-class PatchEmbed(nn.Module):
-    """Non-overlapping ``patch x patch`` conv; returns tokens ``(B, N, C)`` and positions ``(B, N, 2)``."""
+class PairwisePatchEmbed(PatchEmbed):
+    """Patch embedding that also returns positions ``(B, N, 2)`` and handles portrait images
+    stored landscape (``transposed``) by patchifying them in their true orientation."""
 
-    def __init__(self, patch_size: int, dim: int):
-        super().__init__()
-        self.patch_size = patch_size
-        self.proj = nn.Conv2d(3, dim, patch_size, stride=patch_size)
-
-    def forward(self, img: torch.Tensor, transposed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, img: torch.Tensor, transposed: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         b, _, h, w = img.shape
         p = self.patch_size
         if h % p or w % p:
             raise ValueError(f"image size {h}x{w} is not a multiple of the patch size {p}")
         gh, gw = h // p, w // p
-        if not transposed.any():
+        if transposed is None:
             tokens = self.proj(img).flatten(2).transpose(1, 2)
             return tokens, grid_positions(b, gh, gw, img.device)
         # Portrait images stored landscape: patchify in their true orientation.
@@ -226,7 +237,7 @@ class PairwiseNet(nn.Module):
         self.cfg = cfg
         # Never used at inference, but released checkpoints carry it; kept so keys match.
         self.mask_token = nn.Parameter(torch.zeros(1, 1, cfg.dec_embed_dim))
-        self.patch_embed = PatchEmbed(cfg.patch_size, cfg.enc_embed_dim)
+        self.patch_embed = PairwisePatchEmbed(cfg.patch_size, cfg.enc_embed_dim)
         self.enc_blocks = nn.ModuleList(
             [EncoderBlock(cfg.enc_embed_dim, cfg.enc_num_heads, cfg.mlp_ratio) for _ in range(cfg.enc_depth)]
         )
@@ -259,13 +270,16 @@ class PairwiseNet(nn.Module):
         b, _, h, w = img.shape
         if true_shape is None:
             true_shape = torch.tensor([[h, w]], device=img.device).expand(b, 2)
-        true_shape = torch.as_tensor(true_shape, device=img.device).reshape(b, 2)
-        transposed = self._transposed(true_shape, h, w)
+            transposed = None
+        else:
+            true_shape = torch.as_tensor(true_shape, device=img.device).reshape(b, 2)
+            transposed = self._transposed(true_shape, h, w)
+            transposed = transposed if bool(transposed.any()) else None
         x, pos = self.patch_embed(img, transposed)
         rope = rope_table(pos, self.cfg.enc_embed_dim // self.cfg.enc_num_heads, self.cfg.rope_base)
         for blk in self.enc_blocks:
             x = blk(x, rope)
-        return PairwiseEncoding(self.enc_norm(x), pos, true_shape, (h, w))
+        return PairwiseEncoding(self.enc_norm(x), pos, true_shape, (h, w), transposed)
 
     @staticmethod
     def _transposed(true_shape: torch.Tensor, h: int, w: int) -> torch.Tensor:
@@ -297,10 +311,12 @@ class PairwiseNet(nn.Module):
     def _run_head(self, head: nn.Module, tokens: list[torch.Tensor], enc: PairwiseEncoding):
         """Head per orientation group; results in storage layout ``(B, H, W, ...)``."""
         h, w = enc.image_hw
-        with torch.autocast(device_type=tokens[0].device.type, enabled=False):
+        dev = tokens[0].device.type
+        # Heads always run in float32, as upstream (autocast off; "meta" has no autocast).
+        with torch.autocast(device_type=dev if dev != "meta" else "cpu", enabled=False):
             tokens = [t.float() for t in tokens]
-            transposed = self._transposed(enc.true_shape, h, w)
-            if not transposed.any():
+            transposed = enc.transposed
+            if transposed is None:
                 raw, feat = head(tokens, (h, w))
                 return raw.permute(0, 2, 3, 1), feat
             b = tokens[0].shape[0]

@@ -1,0 +1,74 @@
+"""Monocular branch latency on this CPU: full-size MoGe v1 ViT-L, random weights.
+
+One 224x224 image at 256 tokens (16x16 grid, no resize: Mono3R's setting) and at the default
+resolution level 9 (2551 tokens), fp32 and bf16 autocast; FLOPs, GFLOP/s vs the matmul rate
+measured in the same run, and the bf16-vs-fp32 difference.
+Usage: ``python bench/monocular.py [--threads 2] [--reps 3] [--skip-default]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+
+import torch
+from common import count_flops, matmul_gflops, rel_err, timeit
+
+from mono3r.models.monocular import MoGeV1
+
+VITL_V1 = dict(
+    encoder="dinov2_vitl14",
+    remap_output="exp",
+    intermediate_layers=4,
+    dim_upsample=[256, 128, 64],
+    dim_times_res_block_hidden=2,
+    num_res_blocks=2,
+    num_tokens_range=[1275, 2551],
+    last_conv_channels=32,
+    last_conv_size=1,
+)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--skip-default", action="store_true", help="only the 224x224 / 256-token case")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    mm32, mm16 = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16)
+    print(f"threads={args.threads}  matmul fp32 {mm32:.0f} GFLOP/s  bf16 {mm16:.0f} GFLOP/s")
+    model = MoGeV1(**VITL_V1).eval()
+    x = torch.rand(1, 3, 224, 224)
+    cases = [("224x224, 256 tokens", 256)]
+    if not args.skip_default:
+        cases.append(("224x224, level 9 (2551 tokens)", model.tokens_for_level(9)))
+    for name, tokens in cases:
+        res = {}
+        for mode in ("fp32", "bf16"):
+            ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if mode == "bf16" else contextlib.nullcontext
+
+            def run(ctx=ctx, tokens=tokens):
+                with torch.inference_mode(), ctx():
+                    return model(x, tokens)
+
+            flops = count_flops(run)
+            sec = timeit(run, reps=args.reps if tokens <= 256 else 1)
+            res[mode] = run()
+            rate = flops / sec / 1e9
+            roof = mm32 if mode == "fp32" else mm16
+            print(
+                f"{name:32s} {mode}: {sec:7.3f} s  {flops / 1e9:7.1f} GFLOP  {rate:6.1f} GFLOP/s = "
+                f"{100 * rate / roof:5.1f}% of {mode} matmul"
+            )
+        a, b = res["bf16"], res["fp32"]
+        flips = ((a.mask > 0.5) != (b.mask > 0.5)).float().mean().item()
+        print(
+            f"{'':32s} bf16 vs fp32: points {rel_err(a.points, b.points):.2e}  feature "
+            f"{rel_err(a.feature, b.feature):.2e}  mask flips {100 * flips:.3f}%"
+        )
+
+
+if __name__ == "__main__":
+    main()

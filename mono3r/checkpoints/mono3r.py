@@ -1,0 +1,43 @@
+"""Our Mono3R checkpoint: one safetensors file with every weight and a JSON config holding the
+pairwise config, the monocular version + model_config, and the refiner config. No pickles."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from ..models.mono3r import Mono3R
+from ..models.monocular import MoGeV1, MoGeV2
+from ..models.pairwise import PairwiseNet
+from ..models.refine import Refiner, RefinerConfig
+from .dust3r import config_from_kwargs
+from .errors import CheckpointError
+from .state_dict import load_strict, read_ours, save_ours
+
+
+def save_mono3r(model: Mono3R, path) -> Path:
+    config = {
+        "pairwise": model.pairwise.cfg.to_dict(),
+        "monocular": {"version": model.monocular.version, "model_config": model.monocular.config},
+        "refiner": model.refiner.cfg.to_dict(),
+    }
+    return save_ours(path, model, "mono3r", config)
+
+
+def load_mono3r(path) -> Mono3R:
+    kind, config, state = read_ours(path)
+    if kind != "mono3r":
+        raise CheckpointError(path, f"this file holds a {kind!r} model, not Mono3R")
+    try:
+        pcfg = config_from_kwargs(path, config["pairwise"])
+        mono = config["monocular"]
+        rcfg = RefinerConfig(**config["refiner"])
+    except (KeyError, TypeError) as e:
+        raise CheckpointError(path, f"malformed Mono3R config: {e}") from None
+    with torch.device("meta"):
+        cls = MoGeV1 if mono["version"] == 1 else MoGeV2
+        model = Mono3R(PairwiseNet(pcfg), cls(**mono["model_config"]), Refiner(rcfg))
+    load_strict(path, model, state)
+    model.monocular.requires_grad_(False)
+    return model.eval()

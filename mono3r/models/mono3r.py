@@ -1,0 +1,215 @@
+"""Mono3R = pairwise branch (DUSt3R) + frozen monocular branch (MoGe) + mono-guided refinement.
+
+Per image (once, cached in multi-view runs): the pairwise encoder tokens and the monocular
+prediction ``M̂_i`` (invalid pixels set to zero, as the paper does), its validity mask and the
+64-channel feature ``F̂_i`` at image resolution. Per pair: decoder + DPT head give ``P^0_i``,
+``w_i``, ``F_i``; a confidence-weighted Umeyama fit (weights ``w_i * mask_i``) aligns ``M̂_i`` to
+``P^0_i`` (view 2's in view 1's frame); the refiner produces ``P^1 .. P^N``.
+
+Images are ``(B, 3, H, W)`` in ``[-1, 1]``; the monocular branch sees ``(img + 1) / 2`` at
+``ceil(H * W / 196)`` tokens (a 16x16 grid at 224x224, no resize).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from ..geometry.sim3 import Sim3, umeyama
+from .monocular import MoGeV1, MoGeV2, feature_to_image
+from .pairwise import PairwiseEncoding, PairwiseNet
+from .refine import Refiner, RefinerConfig
+
+# Trained in the paper: the last two decoder blocks of each view and the heads (plus the refiner).
+TRAINED_DECODER_BLOCKS = 2
+
+
+@dataclass
+class MonoPrediction:
+    """Monocular branch result for a batch of images, at image resolution."""
+
+    points: torch.Tensor  # (B, H, W, 3), zero where invalid
+    valid: torch.Tensor  # (B, H, W) bool
+    feature: torch.Tensor  # (B, C_mono, H, W), zero where invalid
+
+    def __getitem__(self, idx) -> MonoPrediction:
+        return MonoPrediction(self.points[idx], self.valid[idx], self.feature[idx])
+
+    @staticmethod
+    def cat(items: list[MonoPrediction]) -> MonoPrediction:
+        return MonoPrediction(*(torch.cat([getattr(m, k) for m in items]) for k in ("points", "valid", "feature")))
+
+
+@dataclass
+class ImageCache:
+    """Everything per image that pairs reuse: ``image (B,3,H,W)``, pairwise encoding, mono result."""
+
+    image: torch.Tensor
+    encoding: PairwiseEncoding
+    mono: MonoPrediction
+
+    def __getitem__(self, idx) -> ImageCache:
+        return ImageCache(self.image[idx], self.encoding[idx], self.mono[idx])
+
+    @staticmethod
+    def cat(items: list[ImageCache]) -> ImageCache:
+        return ImageCache(
+            torch.cat([c.image for c in items]),
+            PairwiseEncoding.cat([c.encoding for c in items]),
+            MonoPrediction.cat([c.mono for c in items]),
+        )
+
+
+@dataclass
+class Mono3ROutput:
+    pts1: torch.Tensor  # (B, H, W, 3) final, view 1's frame
+    pts2: torch.Tensor
+    conf1: torch.Tensor  # (B, H, W) pairwise confidence w^0
+    conf2: torch.Tensor
+    iterates: list[tuple[torch.Tensor, torch.Tensor]]  # P^0 .. P^N
+    mono1: torch.Tensor  # aligned monocular pointmaps M_i (B, H, W, 3)
+    mono2: torch.Tensor
+    sim3_1: Sim3
+    sim3_2: Sim3
+    mask1: torch.Tensor  # monocular validity (B, H, W) bool
+    mask2: torch.Tensor
+    extra: dict = field(default_factory=dict)
+
+
+def mono_num_tokens(h: int, w: int) -> int:
+    return math.ceil(h * w / 196)
+
+
+class Mono3R(nn.Module):
+    def __init__(self, pairwise: PairwiseNet, monocular: MoGeV1 | MoGeV2, refiner: Refiner | None = None):
+        super().__init__()
+        if pairwise.cfg.head_type != "dpt":
+            raise ValueError("Mono3R needs a DPT-head pairwise network (the linear head has no feature map F_i)")
+        self.pairwise = pairwise
+        self.monocular = monocular.eval().requires_grad_(False)
+        mono_dim = self._mono_feature_dim(monocular)
+        self.refiner = refiner or Refiner(RefinerConfig(pair_dim=pairwise.cfg.dpt_last_dim, mono_dim=mono_dim))
+        if self.refiner.cfg.pair_dim != pairwise.cfg.dpt_last_dim or self.refiner.cfg.mono_dim != mono_dim:
+            raise ValueError("refiner widths do not match the branches' feature widths")
+
+    @staticmethod
+    def _mono_feature_dim(m) -> int:
+        if m.version == 1:
+            return m.head.upsample_blocks[-1][0][1].out_channels
+        return (
+            m.neck.res_blocks[m.feature_level][0].layers[-1].out_channels
+            if len(m.neck.res_blocks[m.feature_level])
+            else m.neck.resamplers[m.feature_level - 1][1].out_channels
+        )
+
+    # -------------------------------------------------------------- construction & files
+    @classmethod
+    def from_checkpoints(cls, pairwise, monocular, device="cpu", **refiner_kwargs) -> Mono3R:
+        """DUSt3R checkpoint + MoGe checkpoint, fresh refiner (identity at init)."""
+        from ..checkpoints import load_monocular, load_pairwise
+
+        p, m = load_pairwise(pairwise), load_monocular(monocular)
+        ref = Refiner(RefinerConfig(pair_dim=p.cfg.dpt_last_dim, mono_dim=cls._mono_feature_dim(m), **refiner_kwargs))
+        return cls(p, m, ref).to(device)
+
+    def save(self, path):
+        from ..checkpoints.mono3r import save_mono3r
+
+        return save_mono3r(self, path)
+
+    @classmethod
+    def load(cls, path, device="cpu") -> Mono3R:
+        from ..checkpoints.mono3r import load_mono3r
+
+        return load_mono3r(path).to(device)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.monocular.eval()  # frozen branch: never in training mode
+        return self
+
+    def set_trainable(self, decoder_blocks: int = TRAINED_DECODER_BLOCKS) -> list[nn.Parameter]:
+        """The paper's recipe: freeze everything but the last ``decoder_blocks`` decoder blocks
+        of each view, the two heads and the refiner. Returns the trainable parameters."""
+        self.requires_grad_(False)
+        p = self.pairwise
+        trainable = [
+            *p.dec_blocks[-decoder_blocks:],
+            *p.dec_blocks2[-decoder_blocks:],
+            p.dec_norm,
+            p.downstream_head1,
+            p.downstream_head2,
+            self.refiner,
+        ]
+        for mod in trainable:
+            mod.requires_grad_(True)
+        return [q for q in self.parameters() if q.requires_grad]
+
+    # -------------------------------------------------------------- per image
+    @torch.no_grad()
+    def monocular_prediction(self, image: torch.Tensor) -> MonoPrediction:
+        """``image (B, 3, H, W)`` in ``[-1, 1]``."""
+        h, w = image.shape[-2:]
+        out = self.monocular((image.float() + 1) / 2, mono_num_tokens(h, w))
+        valid = out.valid
+        points = torch.where(valid[..., None], out.points.float(), torch.zeros_like(out.points.float()))
+        return MonoPrediction(points, valid, feature_to_image(out.feature.float(), (h, w), valid))
+
+    def encode_images(self, image: torch.Tensor, true_shape: torch.Tensor | None = None) -> ImageCache:
+        return ImageCache(image, self.pairwise.encode(image, true_shape), self.monocular_prediction(image))
+
+    # -------------------------------------------------------------- per pair
+    def forward_pair(self, c1: ImageCache, c2: ImageCache, iters: int | None = None) -> Mono3ROutput:
+        out = self.pairwise.decode(c1.encoding, c2.encoding)
+        p1, p2 = out.pts1, out.pts2
+        b = p1.shape[0]
+        sims, aligned = [], []
+        for pts, conf, c in ((p1, out.conf1, c1), (p2, out.conf2, c2)):
+            wgt = conf.detach() * c.mono.valid.to(conf.dtype)
+            sim = umeyama(c.mono.points.reshape(b, -1, 3), pts.detach().reshape(b, -1, 3), wgt.reshape(b, -1))
+            m = sim.apply(c.mono.points)
+            aligned.append(torch.where(c.mono.valid[..., None], m, torch.zeros_like(m)))
+            sims.append(sim)
+        scale = Refiner.pair_scale(p1.detach(), p2.detach())
+        flags = torch.cat([torch.ones(b, dtype=torch.bool), torch.zeros(b, dtype=torch.bool)]).to(p1.device)
+        refined = self.refiner(
+            pts=torch.cat([p1, p2]),
+            mono=torch.cat(aligned),
+            mono_feat=torch.cat([c1.mono.feature, c2.mono.feature]),
+            pair_feat=torch.cat([out.feat1, out.feat2]),
+            conf=torch.cat([out.conf1, out.conf2]),
+            image=torch.cat([c1.image, c2.image]).to(p1.dtype),
+            is_ref_view=flags,
+            scale=torch.cat([scale, scale]),
+            iters=iters,
+        )
+        iterates = [(p1, p2)] + [(r[:b], r[b:]) for r in refined]
+        return Mono3ROutput(
+            pts1=iterates[-1][0],
+            pts2=iterates[-1][1],
+            conf1=out.conf1,
+            conf2=out.conf2,
+            iterates=iterates,
+            mono1=aligned[0],
+            mono2=aligned[1],
+            sim3_1=sims[0],
+            sim3_2=sims[1],
+            mask1=c1.mono.valid,
+            mask2=c2.mono.valid,
+            extra={"feat1": out.feat1, "feat2": out.feat2},
+        )
+
+    def forward(
+        self, img1: torch.Tensor, img2: torch.Tensor, true_shape1=None, true_shape2=None, iters: int | None = None
+    ) -> Mono3ROutput:
+        """``img1, img2 (B, 3, H, W)`` in ``[-1, 1]``."""
+        if img1.shape == img2.shape:
+            both = self.encode_images(
+                torch.cat([img1, img2]), None if true_shape1 is None else torch.cat([true_shape1, true_shape2])
+            )
+            b = img1.shape[0]
+            return self.forward_pair(both[:b], both[b:], iters)
+        return self.forward_pair(self.encode_images(img1, true_shape1), self.encode_images(img2, true_shape2), iters)

@@ -1,0 +1,163 @@
+"""Mono-guided refinement (paper §3.3): a ConvGRU that corrects pairwise pointmaps using the
+Sim(3)-aligned monocular pointmap, the two branches' features, the confidence and the image.
+
+Choices where the paper is silent (each needed for the method to work as described):
+- **Resolution.** The GRU runs at 1/``stride`` of the image (stride 4: 56x56 at 224) so that
+  refinement costs a small fraction of the pairwise branch (see ``flops_per_pair``). Inputs go
+  down by a learned ``stride x stride`` patchify conv; the residual comes back up by a learned
+  sub-pixel (pixel-shuffle) decoder, so every pixel gets its own offset.
+- **Current estimate in every step.** ``E_cond`` encodes the static inputs
+  ``[M_i, F̂_i, F_i, log w_i, I_i]`` once; a small point encoder adds ``[P^j, M_i - P^j]`` at each
+  step, so later iterations see (and can correct) the error of earlier ones. ``x_S^j`` is the
+  concatenation of both.
+- **Context.** ``c_z, c_r, c_h`` are a 3x3 conv of the condition feature, as in RAFT.
+- **Hidden state.** ``h^0 = tanh(F̂_i)`` with ``F̂_i`` average-pooled to the GRU resolution, so the
+  hidden width equals the monocular feature width (64).
+- **Scale equivariance.** Pairwise pointmaps have arbitrary scale: ``P^0`` and ``M`` are divided
+  by ``z``, the mean distance to the origin of the valid ``P^0`` points of both views, refined,
+  and multiplied back, so scaling the inputs by ``k`` scales the output by ``k``.
+- **Identity at init.** The residual head's last conv starts at zero: an untrained refiner
+  returns ``P^0`` exactly.
+- **Views.** One module serves both views (weights shared); a constant channel tells the
+  reference view (1) from the other (0).
+
+Shapes: pointmaps ``(B, H, W, 3)``; features ``(B, C, H, W)``; conf/masks ``(B, H, W)``;
+images ``(B, 3, H, W)`` in ``[-1, 1]``. ``H, W`` must be multiples of ``stride``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+@dataclass
+class RefinerConfig:
+    pair_dim: int = 128  # F_i channels (DPT last_dim)
+    mono_dim: int = 64  # F̂_i channels; also the GRU hidden width
+    cond_dim: int = 96
+    point_dim: int = 64
+    head_dim: int = 128
+    stride: int = 4
+    iters: int = 2
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class ConvGRU(nn.Module):
+    """The paper's gates: ``z, r = σ(Conv([h, x]) + c)``, ``h̃ = tanh(Conv([r⊙h, x]) + c_h)``,
+    ``h' = (1 - z) ⊙ h + z ⊙ h̃``."""
+
+    def __init__(self, hidden: int, inp: int):
+        super().__init__()
+        self.convz = nn.Conv2d(hidden + inp, hidden, 3, padding=1)
+        self.convr = nn.Conv2d(hidden + inp, hidden, 3, padding=1)
+        self.convh = nn.Conv2d(hidden + inp, hidden, 3, padding=1)
+
+    def forward(self, h, x, cz, cr, ch):
+        hx = torch.cat([h, x], dim=1)
+        z = torch.sigmoid(self.convz(hx) + cz)
+        r = torch.sigmoid(self.convr(hx) + cr)
+        h_tilde = torch.tanh(self.convh(torch.cat([r * h, x], dim=1)) + ch)
+        return (1 - z) * h + z * h_tilde
+
+
+class Refiner(nn.Module):
+    def __init__(self, cfg: RefinerConfig | None = None, **kwargs):
+        super().__init__()
+        cfg = cfg or RefinerConfig(**kwargs)
+        self.cfg = cfg
+        s = cfg.stride
+        static_in = 3 + cfg.mono_dim + cfg.pair_dim + 1 + 3 + 1  # M, F̂, F, log w, I, view flag
+        self.cond_encoder = nn.Sequential(
+            nn.Conv2d(static_in, cfg.cond_dim, s, stride=s),
+            nn.ReLU(),
+            nn.Conv2d(cfg.cond_dim, cfg.cond_dim, 3, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(cfg.cond_dim, cfg.cond_dim, 3, padding=1),
+        )
+        self.context = nn.Conv2d(cfg.cond_dim, 3 * cfg.mono_dim, 3, padding=1)
+        self.point_encoder = nn.Sequential(
+            nn.Conv2d(6, cfg.point_dim, s, stride=s),
+            nn.ReLU(),
+            nn.Conv2d(cfg.point_dim, cfg.point_dim, 3, padding=1),
+            nn.ReLU(),
+        )
+        self.gru = ConvGRU(cfg.mono_dim, cfg.cond_dim + cfg.point_dim)
+        self.delta_head = nn.Sequential(
+            nn.Conv2d(cfg.mono_dim, cfg.head_dim, 3, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(cfg.head_dim, 3 * s * s, 3, padding=1),
+        )
+        nn.init.zeros_(self.delta_head[-1].weight)
+        nn.init.zeros_(self.delta_head[-1].bias)
+
+    @staticmethod
+    def pair_scale(pts1, pts2, valid1=None, valid2=None) -> torch.Tensor:
+        """``(B,)`` mean distance to the origin of the valid points of both views (>= 1e-8)."""
+        d = torch.cat([pts1.norm(dim=-1).flatten(1), pts2.norm(dim=-1).flatten(1)], dim=1)
+        if valid1 is None:
+            return d.mean(1).clamp_min(1e-8)
+        m = torch.cat([valid1.flatten(1), valid2.flatten(1)], dim=1).to(d.dtype)
+        return ((d * m).sum(1) / m.sum(1).clamp_min(1)).clamp_min(1e-8)
+
+    def forward(
+        self,
+        pts: torch.Tensor,
+        mono: torch.Tensor,
+        mono_feat: torch.Tensor,
+        pair_feat: torch.Tensor,
+        conf: torch.Tensor,
+        image: torch.Tensor,
+        is_ref_view: torch.Tensor,
+        scale: torch.Tensor,
+        iters: int | None = None,
+    ) -> list[torch.Tensor]:
+        """Refine one batch of views; returns ``[P^1, ..., P^N]`` each ``(B, H, W, 3)``.
+
+        ``scale (B,)`` is the pair's normaliser (see ``pair_scale``); ``is_ref_view (B,)`` bool.
+        """
+        b, h, w, _ = pts.shape
+        s = self.cfg.stride
+        if h % s or w % s:
+            raise ValueError(f"refinement needs H, W divisible by {s}, got {h}x{w}")
+        k = scale.to(pts.dtype)[:, None, None, None]
+        cur = pts
+        m = mono / k
+        chw = lambda t: t.permute(0, 3, 1, 2)  # noqa: E731
+        flag = is_ref_view.to(pts.dtype)[:, None, None, None].expand(b, 1, h, w)
+        static = torch.cat([chw(m), mono_feat, pair_feat, conf.clamp_min(1e-6).log()[:, None], image, flag], dim=1)
+        cond = self.cond_encoder(static)
+        cz, cr, ch = self.context(cond).chunk(3, dim=1)
+        hidden = torch.tanh(F.avg_pool2d(mono_feat, s))
+        out = []
+        for _ in range(self.cfg.iters if iters is None else iters):
+            p = cur / k
+            x = torch.cat([cond, self.point_encoder(torch.cat([chw(p), chw(m - p)], dim=1))], dim=1)
+            hidden = self.gru(hidden, x, cz, cr, ch)
+            delta = F.pixel_shuffle(self.delta_head(hidden), s).permute(0, 2, 3, 1)
+            # Update in the caller's units, so a zero residual leaves P^j bit-for-bit unchanged.
+            cur = cur + delta * k
+            out.append(cur)
+        return out
+
+    def flops_per_view(self, h: int, w: int) -> int:
+        """Multiply-adds x2 of the convolutions for one view at ``h x w`` (analytic)."""
+        total = 0
+        for conv, hh, ww in self._convs(h, w):
+            k = conv.kernel_size[0] * conv.kernel_size[1]
+            total += 2 * conv.in_channels * conv.out_channels * k * hh * ww
+        return total
+
+    def _convs(self, h, w):
+        s, n = self.cfg.stride, self.cfg.iters
+        lo = (h // s, w // s)
+        once = [c for c in self.cond_encoder if isinstance(c, nn.Conv2d)] + [self.context]
+        each = [c for c in self.point_encoder if isinstance(c, nn.Conv2d)]
+        each += [self.gru.convz, self.gru.convr, self.gru.convh]
+        each += [c for c in self.delta_head if isinstance(c, nn.Conv2d)]
+        return [(c, *lo) for c in once] + [(c, *lo) for c in each] * n
