@@ -28,11 +28,19 @@ class Sim3(NamedTuple):
     t: torch.Tensor
 
     def apply(self, x: torch.Tensor) -> torch.Tensor:
-        """Transform points ``(B, ..., 3)``."""
+        """Transform points ``(B, ..., 3)`` (or ``(..., 3)`` for an unbatched Sim3)."""
+        if self.s.dim() == 0:
+            return (self.s * x.reshape(-1, 3) @ self.R.T + self.t).reshape(x.shape)
         b = x.shape[0]
         flat = x.reshape(b, -1, 3)
         out = self.s[:, None, None] * flat @ self.R.transpose(1, 2) + self.t[:, None]
         return out.reshape(x.shape)
+
+    def inverse_apply(self, y: torch.Tensor) -> torch.Tensor:
+        """The inverse map ``x = R^T (y - t) / s`` on ``(B, ..., 3)``."""
+        b = y.shape[0]
+        flat = (y.reshape(b, -1, 3) - self.t[:, None]) @ self.R
+        return (flat / self.s[:, None, None]).reshape(y.shape)
 
 
 def umeyama(
@@ -57,9 +65,11 @@ def umeyama(
     spread = (wn * (x - mx[:, None]).square().sum(-1)).sum(1)
     degenerate = no_weight | (spread <= eps)
     # Feed roma a well-posed problem on degenerate rows, then overwrite them.
-    safe_w = torch.where(degenerate[:, None], torch.ones_like(w), w)
-    safe_x = torch.where(degenerate[:, None, None], torch.randn_like(x).detach(), x)
-    out = roma.rigid_points_registration(safe_x, y, weights=safe_w, compute_scaling=with_scale)
+    if bool(degenerate.any()):
+        w = torch.where(degenerate[:, None], torch.ones_like(w), w)
+        g = torch.Generator(device=x.device).manual_seed(0)
+        x = torch.where(degenerate[:, None, None], torch.randn(x.shape, generator=g, dtype=x.dtype, device=x.device), x)
+    out = roma.rigid_points_registration(x, y, weights=w, compute_scaling=with_scale)
     R, t = out[0], out[1]
     s = out[2] if with_scale else torch.ones(b, dtype=x.dtype, device=x.device)
     eye = torch.eye(3, dtype=x.dtype, device=x.device).expand(b, 3, 3)

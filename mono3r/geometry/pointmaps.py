@@ -1,0 +1,62 @@
+"""Pointmaps <-> depth, intrinsics, poses. OpenCV axes, pixel intrinsics, pixel centres at
+``+0.5`` (pixel ``(u, v)`` of an image is the point ``(u + 0.5, v + 0.5)``)."""
+
+from __future__ import annotations
+
+import torch
+
+
+def pixel_grid(h: int, w: int, dtype=torch.float32, device=None) -> torch.Tensor:
+    """``(H, W, 2)`` pixel-centre coordinates ``(u + 0.5, v + 0.5)``."""
+    u = torch.arange(w, dtype=dtype, device=device) + 0.5
+    v = torch.arange(h, dtype=dtype, device=device) + 0.5
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    return torch.stack([uu, vv], dim=-1)
+
+
+def depth_to_points(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Camera-frame points ``(..., H, W, 3)`` from z-depth ``(..., H, W)`` and pixel ``K (..., 3, 3)``."""
+    h, w = depth.shape[-2:]
+    uv = pixel_grid(h, w, depth.dtype, depth.device)
+    fx, fy = K[..., 0, 0, None, None], K[..., 1, 1, None, None]
+    cx, cy = K[..., 0, 2, None, None], K[..., 1, 2, None, None]
+    x = (uv[..., 0] - cx) / fx * depth
+    y = (uv[..., 1] - cy) / fy * depth
+    return torch.stack([x, y, depth], dim=-1)
+
+
+def transform_points(T: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
+    """Apply 4x4 ``T (..., 4, 4)`` to points ``(..., H, W, 3)`` (or ``(..., N, 3)``)."""
+    shape = pts.shape
+    flat = pts.reshape(*T.shape[:-2], -1, 3)
+    out = flat @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
+    return out.reshape(shape)
+
+
+def project_points(pts_cam: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Pixel coordinates ``(N, 2)`` (pixel-centre convention) of camera-frame points ``(N, 3)``."""
+    uv = pts_cam[..., :2] / pts_cam[..., 2:3]
+    return uv * torch.stack([K[0, 0], K[1, 1]]) + K[:2, 2]
+
+
+def pairs_from_ground_truth(depth, K, cam2world, edges, scales=None, noise=0.0, seed=0):
+    """Exact (or noisy) pairwise pointmaps in DUSt3R's layout from known geometry.
+
+    depth ``(V, H, W)``, K ``(V, 3, 3)``, cam2world ``(V, 4, 4)``, edges list of ``(i, j)``.
+    Pair ``e = (i, j)``: ``pts1 = s_e (P_i + n)``, ``pts2 = s_e (T_{i<-j} P_j + n)`` with noise
+    ``n ~ noise * depth * N(0, 1)``. Returns ``(pts1, pts2)`` each ``(E, H, W, 3)``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    cams = depth_to_points(depth, K)
+    e = len(edges)
+    scales = torch.ones(e, dtype=depth.dtype) if scales is None else torch.as_tensor(scales, dtype=depth.dtype)
+    p1, p2 = [], []
+    for k, (i, j) in enumerate(edges):
+        T = torch.linalg.inv(cam2world[i]) @ cam2world[j]
+        a, b = cams[i], transform_points(T, cams[j])
+        if noise:
+            a = a + noise * depth[i][..., None] * torch.randn(a.shape, generator=g, dtype=a.dtype)
+            b = b + noise * depth[j][..., None] * torch.randn(b.shape, generator=g, dtype=b.dtype)
+        p1.append(scales[k] * a)
+        p2.append(scales[k] * b)
+    return torch.stack(p1), torch.stack(p2)

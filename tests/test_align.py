@@ -1,0 +1,101 @@
+"""Global alignment on synthetic pairs made from known depth and poses."""
+
+from __future__ import annotations
+
+import math
+
+import roma
+import torch
+
+from mono3r.geometry import pairs_from_ground_truth, umeyama
+from mono3r.multiview import PairPredictions, global_align, make_pairs
+
+
+def _scene(n=5, h=24, w=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    f = 30.0
+    K = torch.tensor([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1.0]], dtype=torch.float64).expand(n, 3, 3).clone()
+    c2w = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+    for v in range(n):
+        ang = math.radians(-30 + 60 * v / (n - 1))
+        c2w[v, :3, :3] = roma.rotvec_to_rotmat(torch.tensor([0.05 * v, ang, 0.02], dtype=torch.float64))
+        c2w[v, :3, 3] = torch.tensor([2 * math.sin(ang), 0.1 * v, -2 * math.cos(ang) + 2])
+    yy, xx = torch.meshgrid(torch.linspace(0, 1, h), torch.linspace(0, 1, w), indexing="ij")
+    depth = torch.stack(
+        [3 + torch.sin(4 * xx + v) + 0.5 * torch.cos(3 * yy) + 0.2 * torch.rand(h, w, generator=g) for v in range(n)]
+    ).double()
+    return depth, K, c2w
+
+
+def _pairs(depth, K, c2w, noise=0.0, seed=0, graph="complete"):
+    edges = make_pairs(len(depth), graph)
+    g = torch.Generator().manual_seed(seed + 1)
+    scales = 0.5 + 1.5 * torch.rand(len(edges), generator=g, dtype=torch.float64)
+    p1, p2 = pairs_from_ground_truth(depth, K, c2w, edges, scales, noise=noise, seed=seed)
+    c = 1 + torch.rand(p1.shape[:-1], generator=g).float() * 3
+    c2 = 1 + torch.rand(p1.shape[:-1], generator=g).float() * 3
+    return PairPredictions(torch.tensor(edges), p1.float(), p2.float(), c, c2)
+
+
+def _pose_errors(res, c2w):
+    """Max relative-rotation error over camera pairs (deg, gauge-free), max camera-centre error
+    after a Sim(3) fit of the centres, and that fit's scale."""
+    est = res.cam2world.double()
+    n = len(c2w)
+    i, j = torch.triu_indices(n, n, 1)
+    rel_gt = c2w[i, :3, :3].transpose(1, 2) @ c2w[j, :3, :3]
+    rel_est = est[i, :3, :3].transpose(1, 2) @ est[j, :3, :3]
+    rot = torch.rad2deg(roma.rotmat_to_rotvec(rel_gt.transpose(1, 2) @ rel_est).norm(dim=-1))
+    sim = umeyama(est[:, :3, 3], c2w[:, :3, 3])
+    cerr = (sim.apply(est[:, :3, 3]) - c2w[:, :3, 3]).norm(dim=-1).max()
+    return rot.max().item(), cerr.item(), sim.s.item()
+
+
+def test_exact_pairs_recover_poses_and_focal():
+    depth, K, c2w = _scene()
+    res = global_align(_pairs(depth, K, c2w), iters=10)
+    rot, cerr, s = _pose_errors(res, c2w)
+    assert rot < 0.1
+    assert cerr < 1e-3 * 2
+    assert ((res.focals.double() - 30).abs() / 30).max() < 1e-3
+    # depth is right up to the global scale
+    torch.testing.assert_close(res.depth.double() * s, depth, rtol=1e-3, atol=1e-3)
+    assert res.history[-1]["loss"] < 1e-3
+
+
+def test_noise_and_an_outlier_pair_degrade_gracefully():
+    depth, K, c2w = _scene(n=6, seed=3)
+    pairs = _pairs(depth, K, c2w, noise=0.01, seed=3)
+    clean_rot, clean_c, _ = _pose_errors(global_align(pairs, iters=10), c2w)
+    assert clean_rot < 0.5 and clean_c < 0.02, (clean_rot, clean_c)
+    # corrupt one pair in both directions: rotate its second view by 20 degrees
+    R = roma.rotvec_to_rotmat(torch.tensor([0.0, math.radians(20), 0.0]))
+    for e, (i, j) in enumerate(pairs.edges.tolist()):
+        if {i, j} == {1, 4}:
+            pairs.pts2[e] = pairs.pts2[e] @ R.T
+    rot, cerr, _ = _pose_errors(global_align(pairs, iters=10), c2w)
+    assert rot < 2.0 and cerr < 0.1, (rot, cerr)
+    rot_l2, _, _ = _pose_errors(global_align(pairs, iters=10, robust=False), c2w)
+    assert rot <= rot_l2 + 1e-6  # the robust objective suffers less from the outlier pair
+
+
+def test_known_focals_and_poses_are_kept():
+    depth, K, c2w = _scene(seed=5)
+    pairs = _pairs(depth, K, c2w, noise=0.005, seed=5)
+    res = global_align(pairs, iters=3, known_focals=torch.full((5,), 30.0), known_cam2world=c2w.float())
+    assert torch.equal(res.focals, torch.full((5,), 30.0))
+    torch.testing.assert_close(res.cam2world, c2w.float())
+    assert (res.depth.double() - depth).abs().max() / depth.max() < 0.05  # metric depth from metric poses
+
+
+def test_min_conf_and_disconnected_graph():
+    depth, K, c2w = _scene()
+    pairs = _pairs(depth, K, c2w)
+    keep = [e for e, (i, j) in enumerate(pairs.edges.tolist()) if 4 not in (i, j)]
+    sub = PairPredictions(pairs.edges[keep], pairs.pts1[keep], pairs.pts2[keep], pairs.conf1[keep], pairs.conf2[keep])
+    import pytest
+
+    with pytest.raises(ValueError, match="appear in no pair"):
+        global_align(sub, n_views=5)
+    res = global_align(pairs, iters=2, min_conf=2.0)
+    assert torch.isfinite(res.pts3d).all()
