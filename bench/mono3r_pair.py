@@ -32,31 +32,35 @@ def main():
     torch.nn.init.normal_(model.refiner.delta_head[-1].weight, std=1e-3)
     x = torch.rand(2, 3, 224, 224) * 2 - 1
     for mode in ("fp32", "bf16"):
-        ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if mode == "bf16" else contextlib.nullcontext
-        with torch.inference_mode(), ctx():
-            enc = model.pairwise.encode(x)
-            mono = model.monocular_prediction(x)
-            dec = model.pairwise.decode(enc[:1], enc[1:])
-            cache = model.encode_images(x)
-        parts = {
-            "pairwise encoder (2 img)": lambda: model.pairwise.encode(x),
-            "decoder + heads": lambda: model.pairwise.decode(enc[:1], enc[1:]),
-            "monocular branch (2 img)": lambda: model.monocular_prediction(x),
-            "Sim(3) alignment (2 views)": lambda: _align(mono, dec),
-            "refinement (N=2)": lambda: _refine(model, cache, dec),
-        }
-        total = 0.0
-        for name, fn in parts.items():
+        bench_mode(model, x, mode, args.reps)
 
-            def run(fn=fn, ctx=ctx):
-                with torch.inference_mode(), ctx():
-                    return fn()
 
-            flops = count_flops(run)
-            sec = timeit(run, reps=args.reps)
-            total += sec
-            print(f"{mode} {name:28s} {sec:7.3f} s  {flops / 1e9:7.1f} GFLOP")
-        print(f"{mode} {'total per pair (all parts)':28s} {total:7.3f} s")
+def bench_mode(model, x, mode: str, reps: int):
+    ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if mode == "bf16" else contextlib.nullcontext
+    with torch.inference_mode(), ctx():
+        enc = model.pairwise.encode(x)
+        mono = model.monocular_prediction(x)
+        dec = model.pairwise.decode(enc[:1], enc[1:])
+        cache = model.encode_images(x)
+    parts = {
+        "pairwise encoder (2 img)": lambda: model.pairwise.encode(x),
+        "decoder + heads": lambda: model.pairwise.decode(enc[:1], enc[1:]),
+        "monocular branch (2 img)": lambda: model.monocular_prediction(x),
+        "Sim(3) alignment (2 views)": lambda: _align(mono, dec),
+        "refinement (N=2)": lambda: _refine(model, cache, dec),
+    }
+    total = 0.0
+    for name, fn in parts.items():
+
+        def run(fn=fn):
+            with torch.inference_mode(), ctx():
+                return fn()
+
+        flops = count_flops(run)
+        sec = timeit(run, reps=reps)
+        total += sec
+        print(f"{mode} {name:28s} {sec:7.3f} s  {flops / 1e9:7.1f} GFLOP")
+    print(f"{mode} {'total per pair (all parts)':28s} {total:7.3f} s")
 
 
 def _align(mono, dec):
