@@ -20,12 +20,67 @@ def _cmd_info(args) -> int:
     return 0
 
 
+def _cmd_reconstruct(args) -> int:
+    import time
+
+    from .io.export import export_all
+    from .multiview import reconstruct
+
+    t0 = time.perf_counter()
+    scene = reconstruct(
+        args.images,
+        checkpoint=args.checkpoint,
+        mono=args.mono,
+        graph=args.graph,
+        size=args.size,
+        iters=args.iters,
+        min_conf=args.min_conf,
+        device=args.device,
+        dtype=args.dtype,
+        batch_size=args.batch_size,
+        progress=not args.quiet,
+    )
+    t1 = time.perf_counter()
+    files = export_all(scene, args.out)
+    t2 = time.perf_counter()
+    info = scene.info
+    print(
+        f"views: {scene.num_views}  pairs: {info['pairs']} ({info['graph']})  size: {scene.hw[0]}x{scene.hw[1]}"
+        f"  model: {info['model']}"
+    )
+    for stage, sec in info["timings_s"].items():
+        print(f"  {stage:18s} {sec:8.2f} s")
+    print(f"  {'exports':18s} {t2 - t1:8.2f} s")
+    print(
+        f"total {t2 - t0:.1f} s; mean confidence {scene.conf.mean():.3f}; "
+        f"{100 * scene.mask.mean():.1f}% of pixels above --min-conf {args.min_conf}"
+    )
+    for k, p in files.items():
+        print(f"  {k:8s} -> {p}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mono3r", description="Mono3R: monocular cues for geometric 3D reconstruction")
     sub = p.add_subparsers(dest="command", required=True)
     info = sub.add_parser("info", help="describe a checkpoint (DUSt3R .pth / HF folder, MoGe model.pt, ours)")
     info.add_argument("checkpoint")
     info.set_defaults(func=_cmd_info)
+
+    rec = sub.add_parser("reconstruct", help="reconstruct a scene from photos")
+    rec.add_argument("images", nargs="+", help="image files and/or folders")
+    rec.add_argument("--checkpoint", required=True, help="DUSt3R (.pth / HF folder / ours) or Mono3R checkpoint")
+    rec.add_argument("--mono", help="MoGe model.pt (with a DUSt3R checkpoint: Mono3R with a fresh refiner)")
+    rec.add_argument("--out", required=True, help="output folder")
+    rec.add_argument("--graph", default="complete", help="complete | swin-K | logwin-K | oneref-I (default complete)")
+    rec.add_argument("--size", type=int, default=512, help="224 or 512 (as the checkpoint was trained)")
+    rec.add_argument("--iters", type=int, default=10, help="global-alignment iterations (default 10)")
+    rec.add_argument("--min-conf", type=float, default=3.0, help="confidence threshold for exported points")
+    rec.add_argument("--device", default="cpu", help="cpu | cuda | mps")
+    rec.add_argument("--dtype", choices=["fp32", "bf16", "fp16"], default="fp32", help="autocast for the network")
+    rec.add_argument("--batch-size", type=int, default=4)
+    rec.add_argument("--quiet", action="store_true", help="no progress bars")
+    rec.set_defaults(func=_cmd_reconstruct)
     return p
 
 
@@ -33,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError, MemoryError) as e:
         # Our loaders raise ValueError subclasses whose message names the file and the problem.
         print(f"mono3r {args.command}: error: {e}", file=sys.stderr)
         return 2

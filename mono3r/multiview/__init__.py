@@ -1,6 +1,8 @@
 """Multi-view reconstruction: pair graphs, cached inference, global alignment."""
 
 from .align import AlignResult, PairPredictions, global_align
+from .inference import run_pairs
 from .pairs import make_pairs
+from .reconstruct import load_model, reconstruct
 
-__all__ = ["AlignResult", "PairPredictions", "global_align", "make_pairs"]
+__all__ = ["AlignResult", "PairPredictions", "global_align", "load_model", "make_pairs", "reconstruct", "run_pairs"]

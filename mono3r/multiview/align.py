@@ -1,7 +1,8 @@
 """Global alignment: bring every pair's pointmaps into one world frame (DUSt3R §3.4).
 
 Unknowns per image ``v``: depth map ``d_v (H, W)``, camera-to-world pose ``(R_v, t_v)``,
-focal ``f_v`` (square pixels, principal point fixed, by default the image centre); per pair
+focal ``f_v`` (square pixels, principal point fixed, by default the image centre; bounded to
+``[0.1, 20] * max(H, W)`` pixels, i.e. a field of view of about 3 to 157 degrees); per pair
 ``e``: a Sim(3) ``T_e`` from the world to the pair's frame. Objective::
 
     sum_e sum_{v in e} sum_p  w_e,v(p) * || X_v(p) - T_e^-1(P_e,v(p)) ||,     w = log(conf)
@@ -135,12 +136,9 @@ class _Problem:
         self.weight = torch.where(conf >= min_conf, conf.clamp_min(1).log(), torch.zeros_like(conf))
         self.view_of = torch.cat([self.edges[:, :1].expand(e, n), self.edges[:, 1:].expand(e, n)], dim=1)
         self.conf_max = torch.ones(n_views, n)
-        for k in range(2):
-            c = conf[:, k * n : (k + 1) * n]
-            idx = self.edges[:, k]
-            self.conf_max = torch.maximum(
-                self.conf_max, torch.zeros_like(self.conf_max).index_reduce_(0, idx, c, "amax", include_self=False)
-            )
+        for e, (a, b) in enumerate(self.edges.tolist()):
+            self.conf_max[a] = torch.maximum(self.conf_max[a], conf[e, :n])
+            self.conf_max[b] = torch.maximum(self.conf_max[b], conf[e, n:])
 
     def gather_world(self, X: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
         """``X (V, N, 3)`` -> per-edge world points ``(E, 2N, 3)`` (or at ``index`` of ``2N``)."""
@@ -245,12 +243,15 @@ def global_align(
         if mean_conf[e] > best_score[i]:
             best_score[i] = mean_conf[e]
             pts_cam[i], wcam[i] = prob.pts[e, :n], prob.weight[e, :n]
+    # Focal lengths outside ~3..157 degrees of field of view are not cameras; bound them.
+    focal_range = (0.1 * max(h, w), 20.0 * max(h, w))
     if known_focals is not None:
         focal = known_focals.to(dt).clone()
     else:
         focal = estimate_focal(pts_cam.reshape(n_views, h, w, 3), wcam.reshape(n_views, h, w), pp)
         no_cam = best_score < 0
         focal[no_cam] = float(max(h, w))
+        focal = focal.clamp(*focal_range)
     # Pose and depth from the Sim(3) between the camera-frame points and the world points.
     sim = umeyama(pts_cam, X, wcam)
     R, t = sim.R, sim.t
@@ -303,7 +304,7 @@ def global_align(
             if known_focals is None:
                 num = (W * depth * depth * (a * a + b * b)).sum(1)
                 den = (W * depth * (a * Z[..., 0] + b * Z[..., 1])).sum(1)
-                focal = torch.where(den > 0, num / den.clamp_min(1e-12), focal)
+                focal = torch.where(den > 0, num / den.clamp_min(1e-12), focal).clamp(*focal_range)
         # 4. scale gauge (the objective does not depend on it)
         if known_cam2world is None:
             c = torch.exp(sim.s.log().mean())

@@ -1,0 +1,264 @@
+"""Exports of a :class:`~mono3r.io.scene.Scene`: PLY, GLB, COLMAP (text and binary), depth and
+confidence PNGs, cameras JSON. Every file is written atomically (temp file + rename)."""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import PIL.Image
+
+from ..checkpoints.state_dict import atomic_write
+from .scene import Scene
+
+
+def _points(scene: Scene, max_points: int | None = None, seed: int = 0):
+    """Masked world points ``(N, 3)``, colours ``(N, 3)`` uint8, and their (view, row, col)."""
+    v, r, c = np.nonzero(scene.mask)
+    if max_points is not None and len(v) > max_points:
+        keep = np.sort(np.random.default_rng(seed).choice(len(v), max_points, replace=False))
+        v, r, c = v[keep], r[keep], c[keep]
+    return scene.pts3d[v, r, c].astype(np.float32), scene.images[v, r, c], (v, r, c)
+
+
+def write_ply(scene: Scene, path) -> Path:
+    """Binary little-endian PLY: float x, y, z; uchar red, green, blue; float confidence."""
+    xyz, rgb, (v, r, c) = _points(scene)
+    conf = scene.conf[v, r, c].astype(np.float32)
+    rec = np.empty(
+        len(xyz),
+        dtype=[
+            ("x", "<f4"),
+            ("y", "<f4"),
+            ("z", "<f4"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+            ("confidence", "<f4"),
+        ],
+    )
+    rec["x"], rec["y"], rec["z"] = xyz.T
+    rec["red"], rec["green"], rec["blue"] = rgb.T
+    rec["confidence"] = conf
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment mono3r point cloud (world frame, OpenCV cameras)\n"
+        f"element vertex {len(rec)}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nproperty float confidence\nend_header\n"
+    )
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            f.write(header.encode("ascii"))
+            f.write(rec.tobytes())
+
+    return atomic_write(path, write)
+
+
+def frustum_mesh(c2w: np.ndarray, K: np.ndarray, w: int, h: int, size: float):
+    """A camera pyramid (apex at the centre, base at depth ``size``) as vertices and faces."""
+    corners = np.array([[0, 0], [w, 0], [w, h], [0, h]], dtype=np.float64)
+    rays = np.concatenate([(corners - K[:2, 2]) / np.diag(K)[:2], np.ones((4, 1))], axis=1) * size
+    verts = np.concatenate([np.zeros((1, 3)), rays]) @ c2w[:3, :3].T + c2w[:3, 3]
+    faces = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 4], [0, 4, 1]])
+    return verts, faces
+
+
+def write_glb(scene: Scene, path, max_points: int = 500_000) -> Path:
+    """GLB with the coloured point cloud and one frustum mesh per camera (trimesh)."""
+    import trimesh
+
+    xyz, rgb, _ = _points(scene, max_points)
+    tscene = trimesh.Scene()
+    tscene.add_geometry(
+        trimesh.PointCloud(xyz, colors=np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], 1)),
+        geom_name="points",
+    )
+    extent = np.linalg.norm(xyz.max(0) - xyz.min(0)) if len(xyz) else 1.0
+    size = 0.05 * max(extent, 1e-6)
+    h, w = scene.hw
+    for k in range(scene.num_views):
+        verts, faces = frustum_mesh(scene.cam2world[k], scene.K[k], w, h, size)
+        mesh = trimesh.Trimesh(verts, faces, process=False)
+        mesh.visual.vertex_colors = np.tile(np.array([[255, 64, 32, 255]], np.uint8), (len(verts), 1))
+        tscene.add_geometry(mesh, geom_name=f"camera_{k:03d}")
+    data = tscene.export(file_type="glb")
+    return atomic_write(path, lambda tmp: Path(tmp).write_bytes(data))
+
+
+def _w2c_quat(c2w: np.ndarray):
+    """COLMAP's world-to-camera ``(qw, qx, qy, qz)`` and ``t``."""
+    R = c2w[:3, :3].T
+    t = -R @ c2w[:3, 3]
+    # Shepperd's method, numerically safe for all rotations.
+    m = R
+    tr = np.trace(m)
+    if tr > 0:
+        s = np.sqrt(tr + 1.0) * 2
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    q = np.array(q)
+    return (q if q[0] >= 0 else -q), t
+
+
+def write_colmap(scene: Scene, folder, max_points: int = 200_000, binary: bool = True, text: bool = True) -> Path:
+    """A COLMAP sparse model: one PINHOLE camera per view, poses, and 3D points with a
+    one-observation track each (the pixel they came from). Pixel centres at +0.5, as COLMAP."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    h, w = scene.hw
+    xyz, rgb, (v, r, c) = _points(scene, max_points)
+    order = np.argsort(v, kind="stable")
+    xyz, rgb, v, r, c = xyz[order], rgb[order], v[order], r[order], c[order]
+    cams = [
+        (k + 1, "PINHOLE", w, h, [scene.K[k][0, 0], scene.K[k][1, 1], scene.K[k][0, 2], scene.K[k][1, 2]])
+        for k in range(scene.num_views)
+    ]
+    images = []
+    for k in range(scene.num_views):
+        q, t = _w2c_quat(scene.cam2world[k])
+        sel = np.nonzero(v == k)[0]
+        pts2d = np.stack([c[sel] + 0.5, r[sel] + 0.5], 1)
+        images.append((k + 1, q, t, k + 1, scene.names[k], pts2d, sel + 1))
+    point_idx = np.zeros(len(xyz), dtype=np.int64)
+    for k in range(scene.num_views):
+        sel = np.nonzero(v == k)[0]
+        point_idx[sel] = np.arange(len(sel))
+    if text:
+        lines = ["# Camera list: CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
+        lines += [
+            f"{cid} {model} {cw} {ch} " + " ".join(f"{p:.10g}" for p in params) for cid, model, cw, ch, params in cams
+        ]
+        atomic_write(folder / "cameras.txt", lambda tmp: Path(tmp).write_text("\n".join(lines) + "\n"))
+        lines = [
+            "# Image list: IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME / POINTS2D[] as (X, Y, POINT3D_ID)"
+        ]
+        for iid, q, t, cid, name, pts2d, pids in images:
+            lines.append(f"{iid} " + " ".join(f"{x:.12g}" for x in (*q, *t)) + f" {cid} {name}")
+            lines.append(" ".join(f"{x:.6f} {y:.6f} {p}" for (x, y), p in zip(pts2d, pids)))
+        atomic_write(folder / "images.txt", lambda tmp: Path(tmp).write_text("\n".join(lines) + "\n"))
+        lines = ["# 3D point list: POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)"]
+        lines += [
+            f"{i + 1} {p[0]:.7g} {p[1]:.7g} {p[2]:.7g} {col[0]} {col[1]} {col[2]} 0 {v[i] + 1} {point_idx[i]}"
+            for i, (p, col) in enumerate(zip(xyz, rgb))
+        ]
+        atomic_write(folder / "points3D.txt", lambda tmp: Path(tmp).write_text("\n".join(lines) + "\n"))
+    if binary:
+
+        def cameras_bin(tmp):
+            with open(tmp, "wb") as f:
+                f.write(struct.pack("<Q", len(cams)))
+                for cid, _, cw, ch, params in cams:
+                    f.write(struct.pack("<iiQQ4d", cid, 1, cw, ch, *params))
+
+        def images_bin(tmp):
+            with open(tmp, "wb") as f:
+                f.write(struct.pack("<Q", len(images)))
+                for iid, q, t, cid, name, pts2d, pids in images:
+                    f.write(struct.pack("<i7di", iid, *q, *t, cid))
+                    f.write(name.encode("utf-8") + b"\x00")
+                    f.write(struct.pack("<Q", len(pts2d)))
+                    rec = np.empty(len(pts2d), dtype=[("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
+                    rec["x"], rec["y"], rec["id"] = pts2d[:, 0], pts2d[:, 1], pids
+                    f.write(rec.tobytes())
+
+        def points_bin(tmp):
+            rec = np.empty(
+                len(xyz),
+                dtype=[
+                    ("id", "<u8"),
+                    ("xyz", "<f8", 3),
+                    ("rgb", "u1", 3),
+                    ("err", "<f8"),
+                    ("len", "<u8"),
+                    ("img", "<i4"),
+                    ("p2d", "<i4"),
+                ],
+            )
+            rec["id"] = np.arange(1, len(xyz) + 1)
+            rec["xyz"], rec["rgb"], rec["err"], rec["len"] = xyz, rgb, 0.0, 1
+            rec["img"], rec["p2d"] = v + 1, point_idx
+            with open(tmp, "wb") as f:
+                f.write(struct.pack("<Q", len(xyz)))
+                f.write(rec.tobytes())
+
+        atomic_write(folder / "cameras.bin", cameras_bin)
+        atomic_write(folder / "images.bin", images_bin)
+        atomic_write(folder / "points3D.bin", points_bin)
+    return folder
+
+
+def colormap(x: np.ndarray) -> np.ndarray:
+    """``x`` in [0, 1] -> ``(..., 3)`` uint8, a perceptually ordered blue-green-yellow ramp."""
+    x = np.clip(x, 0, 1)[..., None]
+    stops = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], np.float64)
+    pos = x * (len(stops) - 1)
+    lo = np.clip(np.floor(pos).astype(int), 0, len(stops) - 2)
+    frac = pos - lo
+    return (stops[lo[..., 0]] * (1 - frac) + stops[lo[..., 0] + 1] * frac).astype(np.uint8)
+
+
+def _save_png(img: PIL.Image.Image, path) -> Path:
+    return atomic_write(path, lambda tmp: img.save(tmp, format="PNG"))
+
+
+def write_depth_maps(scene: Scene, folder) -> Path:
+    """Per view: 16-bit depth PNG (``depth = png * scale``), 8-bit confidence PNG, colour
+    previews; ``depth.json`` holds each view's scale."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    scales = {}
+    for k, name in enumerate(scene.names):
+        stem = Path(name).stem
+        d = np.nan_to_num(scene.depth[k], nan=0.0, posinf=0.0, neginf=0.0).clip(min=0)
+        scale = float(d.max()) / 65535 if d.max() > 0 else 1.0
+        scales[f"{stem}_depth.png"] = scale
+        _save_png(PIL.Image.fromarray(np.round(d / scale).astype(np.uint16)), folder / f"{stem}_depth.png")
+        valid = scene.mask[k] & (d > 0)
+        lo, hi = np.percentile(d[valid], [2, 98]) if valid.any() else (0.0, 1.0)
+        prev = colormap((d - lo) / max(hi - lo, 1e-12))
+        prev[~valid] = 0
+        _save_png(PIL.Image.fromarray(prev), folder / f"{stem}_depth_preview.png")
+        conf = scene.conf[k]
+        c8 = np.round(255 * (conf - conf.min()) / max(float(conf.max() - conf.min()), 1e-12)).astype(np.uint8)
+        _save_png(PIL.Image.fromarray(c8), folder / f"{stem}_conf.png")
+        _save_png(PIL.Image.fromarray(colormap(c8 / 255.0)), folder / f"{stem}_conf_preview.png")
+    meta = {"depth_png": "depth = value * scale (z along the optical axis, scene units)", "scale": scales}
+    atomic_write(folder / "depth.json", lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=2)))
+    return folder
+
+
+def write_cameras_json(scene: Scene, path) -> Path:
+    h, w = scene.hw
+    views = [
+        {"name": n, "cam2world": scene.cam2world[k].tolist(), "K": scene.K[k].tolist(), "width": w, "height": h}
+        for k, n in enumerate(scene.names)
+    ]
+    doc = {
+        "conventions": "cam2world 4x4, OpenCV axes (x right, y down, z forward); K in pixels, pixel centres at +0.5",
+        "views": views,
+    }
+    return atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=2)))
+
+
+def export_all(scene: Scene, out_dir) -> dict[str, Path]:
+    """Every export into ``out_dir``; returns what went where."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    return {
+        "points": write_ply(scene, out / "points.ply"),
+        "glb": write_glb(scene, out / "scene.glb"),
+        "cameras": write_cameras_json(scene, out / "cameras.json"),
+        "colmap": write_colmap(scene, out / "colmap"),
+        "depth": write_depth_maps(scene, out / "depth"),
+        "scene": scene.save(out / "scene.npz"),
+    }

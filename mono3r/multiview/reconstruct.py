@@ -1,0 +1,132 @@
+"""``reconstruct``: photos -> :class:`~mono3r.io.scene.Scene` (the ``mono3r reconstruct`` command)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from ..io.images import View, load_images
+from ..io.scene import Scene
+from ..models import Mono3R, PairwiseNet
+from .align import global_align
+from .inference import pair_bytes, run_pairs
+from .pairs import make_pairs, max_images_for
+
+
+def load_model(checkpoint, mono=None) -> PairwiseNet | Mono3R:
+    """A Mono3R checkpoint (ours), or a DUSt3R checkpoint (+ optional MoGe one: fresh refiner)."""
+    from ..checkpoints import load_pairwise
+    from ..checkpoints.dust3r import detect_format
+    from ..checkpoints.state_dict import read_ours
+
+    if detect_format(checkpoint) == "ours":
+        kind, _, _ = read_ours(checkpoint)
+        if kind == "mono3r":
+            if mono is not None:
+                raise ValueError(f"{checkpoint} is a Mono3R checkpoint with its own monocular branch; drop --mono")
+            return Mono3R.load(checkpoint)
+    if mono is not None:
+        return Mono3R.from_checkpoints(pairwise=checkpoint, monocular=mono)
+    return load_pairwise(checkpoint)
+
+
+def _common_crop(views: list[View]) -> tuple[list[View], bool]:
+    """Centre-crop every view to the smallest common size (alignment needs one image size)."""
+    shapes = {tuple(v.img.shape[-2:]) for v in views}
+    if len(shapes) == 1:
+        return views, False
+    h = min(s[0] for s in shapes)
+    w = min(s[1] for s in shapes)
+    out = []
+    for v in views:
+        H, W = v.img.shape[-2:]
+        top, left = (H - h) // 2, (W - w) // 2
+        img = v.img[..., top : top + h, left : left + w].contiguous()
+        out.append(View(img, torch.tensor([[h, w]], dtype=torch.int32), v.idx, v.instance, v.name, v.original_hw))
+    return out, True
+
+
+def reconstruct(
+    inputs,
+    checkpoint=None,
+    mono=None,
+    model: PairwiseNet | Mono3R | None = None,
+    graph: str = "complete",
+    size: int = 512,
+    iters: int = 10,
+    min_conf: float = 3.0,
+    device: str = "cpu",
+    dtype: str | None = None,
+    batch_size: int = 4,
+    memory_gb: float | None = None,
+    progress: bool = True,
+) -> Scene:
+    """Reconstruct a scene from images (a folder or a list of files)."""
+    timings = {}
+    t0 = time.perf_counter()
+    if model is None:
+        if checkpoint is None:
+            raise ValueError("reconstruct needs a checkpoint (or a model)")
+        model = load_model(checkpoint, mono)
+    pairwise = model.pairwise if isinstance(model, Mono3R) else model
+    trained = max(pairwise.cfg.img_size)
+    if trained in (224, 512) and size > trained:
+        raise ValueError(f"the checkpoint was trained at {trained} px; --size {size} is larger (use --size {trained})")
+    timings["load model"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    views = load_images(inputs, size=size)
+    if len(views) < 2:
+        raise ValueError(f"reconstruction needs at least 2 images, got {len(views)}")
+    views, cropped = _common_crop(views)
+    timings["load images"] = time.perf_counter() - t0
+    pairs = make_pairs(len(views), graph)
+    h, w = views[0].img.shape[-2:]
+    budget = (memory_gb if memory_gb is not None else _available_gb()) * 1e9
+    if len(pairs) * pair_bytes(h, w) > 0.6 * budget:
+        allowed = max_images_for(graph, int(0.6 * budget / pair_bytes(h, w)))
+        raise MemoryError(
+            f"{len(pairs)} pairs of {h}x{w} need about {len(pairs) * pair_bytes(h, w) / 1e9:.1f} GB; with "
+            f"{budget / 1e9:.1f} GB the '{graph}' graph allows about {allowed} images (try swin-5 or logwin-3)"
+        )
+    images = torch.cat([v.img for v in views])
+    pred = run_pairs(
+        model, images, pairs, batch_size=batch_size, device=device, dtype=dtype, progress=progress, timings=timings
+    )
+    t0 = time.perf_counter()
+    res = global_align(pred, n_views=len(views), iters=iters, progress=False)
+    timings["global alignment"] = time.perf_counter() - t0
+    rgb = np.stack([v.rgb for v in views])
+    conf = res.conf.numpy()
+    return Scene(
+        names=[v.name for v in views],
+        images=rgb,
+        pts3d=res.pts3d.numpy(),
+        depth=res.depth.numpy(),
+        conf=conf,
+        mask=conf >= min_conf,
+        cam2world=res.cam2world.double().numpy(),
+        K=res.K.double().numpy(),
+        info={
+            "pairs": len(pairs),
+            "graph": graph,
+            "size": size,
+            "cropped_to_common_size": cropped,
+            "model": type(model).__name__,
+            "min_conf": min_conf,
+            "timings_s": timings,
+            "alignment_loss": res.history[-1]["loss"],
+        },
+    )
+
+
+def _available_gb() -> float:
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) / 1e6
+    except OSError:
+        pass
+    return 8.0

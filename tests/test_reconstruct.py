@@ -1,0 +1,171 @@
+"""``mono3r reconstruct`` end to end on the tiny parity checkpoints; every output opens in its reader."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import PIL.Image
+import pytest
+import torch
+from conftest import parity_file
+
+from mono3r.cli import main
+from mono3r.io.scene import Scene
+
+
+@pytest.fixture(scope="module")
+def photos(tmp_path_factory):
+    d = tmp_path_factory.mktemp("photos")
+    yy, xx = np.mgrid[0:96, 0:128]
+    for k in range(4):
+        img = np.stack([np.sin(xx / 9 + k) * 120 + 128, np.cos(yy / 7 - k) * 120 + 128, (xx + yy + 10 * k) % 255], -1)
+        PIL.Image.fromarray(img.astype(np.uint8)).save(d / f"im{k}.png")
+    return d
+
+
+@pytest.fixture(scope="module")
+def reconstruction(photos, tmp_path_factory):
+    out = tmp_path_factory.mktemp("out")
+    rc = main(
+        [
+            "reconstruct",
+            str(photos),
+            "--checkpoint",
+            str(parity_file("dust3r", "models", "tiny_dpt.pth")),
+            "--mono",
+            str(parity_file("moge", "tiny_v1", "model.pt")),
+            "--out",
+            str(out),
+            "--size",
+            "64",
+            "--min-conf",
+            "1.0",
+            "--quiet",
+        ]
+    )
+    assert rc == 0
+    return out
+
+
+def test_outputs_open_in_their_readers(reconstruction):
+    import pycolmap
+    import trimesh
+
+    out = reconstruction
+    cams = json.loads((out / "cameras.json").read_text())["views"]
+    assert [c["name"] for c in cams] == [f"im{k}.png" for k in range(4)]
+    for c in cams:
+        c2w = np.array(c["cam2world"])
+        assert c2w.shape == (4, 4) and np.allclose(c2w[:3, :3] @ c2w[:3, :3].T, np.eye(3), atol=1e-5)
+        assert np.array(c["K"]).shape == (3, 3) and c["width"] == 64 and c["height"] == 48
+    # PLY and GLB through trimesh
+    ply = trimesh.load(out / "points.ply")
+    assert len(ply.vertices) == 4 * 48 * 64
+    glb = trimesh.load(out / "scene.glb")
+    assert "points" in glb.geometry and sum(k.startswith("camera_") for k in glb.geometry) == 4
+    # COLMAP: pycolmap reads it, and a 3D point reprojects onto its 2D observation
+    rec = pycolmap.Reconstruction(str(out / "colmap"))
+    assert rec.num_images() == 4 and rec.num_points3D() > 0
+    pid, p3 = next(iter(rec.points3D.items()))
+    el = p3.track.elements[0]
+    image = rec.images[el.image_id]
+    xy = image.points2D[el.point2D_idx].xy
+    cam = rec.cameras[image.camera_id]
+    world_to_cam = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
+    proj = cam.img_from_cam(world_to_cam * p3.xyz)
+    assert np.abs(np.asarray(proj).reshape(-1)[:2] - np.asarray(xy)).max() < 1e-2
+    # COLMAP text files parse and agree with JSON poses
+    lines = [ln for ln in (out / "colmap" / "images.txt").read_text().splitlines() if ln and not ln.startswith("#")]
+    assert len(lines) == 8 and lines[0].split()[-1] == "im0.png"
+    # depth PNGs: 16-bit with the scale in depth.json reproduce the scene's depth
+    scene = Scene.load(out / "scene.npz")
+    meta = json.loads((out / "depth" / "depth.json").read_text())
+    png = np.asarray(PIL.Image.open(out / "depth" / "im0_depth.png")).astype(np.float64)
+    depth = png * meta["scale"]["im0_depth.png"]
+    assert np.abs(depth - scene.depth[0]).max() <= meta["scale"]["im0_depth.png"]
+    for name in ("im0_depth_preview.png", "im0_conf.png", "im0_conf_preview.png"):
+        assert PIL.Image.open(out / "depth" / name).size == (64, 48)
+    assert not list(out.rglob(".*tmp"))
+
+
+def test_scene_round_trip_and_consistency(reconstruction):
+    scene = Scene.load(reconstruction / "scene.npz")
+    assert scene.num_views == 4 and scene.pts3d.shape == (4, 48, 64, 3)
+    # world points are the depth maps unprojected with K and cam2world
+    from mono3r.geometry import depth_to_points, transform_points
+
+    pts = transform_points(
+        torch.from_numpy(scene.cam2world).float(),
+        depth_to_points(torch.from_numpy(scene.depth), torch.from_numpy(scene.K).float()),
+    )
+    np.testing.assert_allclose(pts.numpy(), scene.pts3d, rtol=1e-4, atol=1e-4)
+
+
+def test_clear_errors(photos, tmp_path, capsys):
+    ck = str(parity_file("dust3r", "models", "tiny_dpt.pth"))
+    one = tmp_path / "one"
+    one.mkdir()
+    PIL.Image.open(photos / "im0.png").save(one / "a.png")
+    assert (
+        main(["reconstruct", str(one), "--checkpoint", ck, "--out", str(tmp_path / "o"), "--size", "64", "--quiet"])
+        == 2
+    )
+    assert "at least 2 images" in capsys.readouterr().err
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"nope")
+    assert (
+        main(
+            [
+                "reconstruct",
+                str(photos / "im0.png"),
+                str(bad),
+                "--checkpoint",
+                ck,
+                "--out",
+                str(tmp_path / "o"),
+                "--size",
+                "64",
+                "--quiet",
+            ]
+        )
+        == 2
+    )
+    assert "bad.png" in capsys.readouterr().err
+    assert (
+        main(
+            [
+                "reconstruct",
+                str(photos),
+                "--checkpoint",
+                str(tmp_path / "missing.pth"),
+                "--out",
+                str(tmp_path / "o"),
+                "--quiet",
+            ]
+        )
+        == 2
+    )
+    assert "missing.pth" in capsys.readouterr().err
+
+
+def test_mixed_aspect_ratios_and_plain_dust3r(tmp_path):
+    from mono3r.multiview import reconstruct
+
+    d = tmp_path / "mixed"
+    d.mkdir()
+    rng = np.random.default_rng(0)
+    for k, (w, h) in enumerate([(128, 96), (96, 128), (128, 96)]):
+        PIL.Image.fromarray(rng.integers(0, 255, (h, w, 3), dtype=np.uint8)).save(d / f"m{k}.png")
+    scene = reconstruct(d, checkpoint=parity_file("dust3r", "models", "tiny_linear.pth"), size=64, progress=False)
+    assert scene.info["cropped_to_common_size"] and scene.hw == (48, 48)
+    assert scene.info["model"] == "PairwiseNet"
+
+
+def test_memory_limit_says_how_many_images_fit(photos):
+    from mono3r.multiview import reconstruct
+
+    with pytest.raises(MemoryError, match="allows about"):
+        reconstruct(
+            photos, checkpoint=parity_file("dust3r", "models", "tiny_dpt.pth"), size=64, memory_gb=1e-4, progress=False
+        )
