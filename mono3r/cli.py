@@ -60,6 +60,29 @@ def _cmd_reconstruct(args) -> int:
     return 0
 
 
+def _cmd_synth(args) -> int:
+    import time
+
+    from .data.dataset import write_dataset
+
+    t0 = time.perf_counter()
+    index = write_dataset(
+        args.out,
+        scenes=args.scenes,
+        views=args.views,
+        kind=args.kind,
+        seed=args.seed,
+        size=(args.height, args.width),
+        progress=not args.quiet,
+    )
+    dt = time.perf_counter() - t0
+    n = args.scenes * args.views
+    print(
+        f"wrote {args.scenes} scenes x {args.views} views ({n} frames) in {dt:.1f} s ({n / dt:.1f} frames/s): {index}"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mono3r", description="Mono3R: monocular cues for geometric 3D reconstruction")
     sub = p.add_subparsers(dest="command", required=True)
@@ -81,6 +104,17 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--batch-size", type=int, default=4)
     rec.add_argument("--quiet", action="store_true", help="no progress bars")
     rec.set_defaults(func=_cmd_reconstruct)
+
+    syn = sub.add_parser("synth", help="render a synthetic dataset with exact ground truth")
+    syn.add_argument("--out", required=True)
+    syn.add_argument("--scenes", type=int, default=10)
+    syn.add_argument("--views", type=int, default=8)
+    syn.add_argument("--kind", choices=["indoor", "object", "outdoor", "mixed"], default="indoor")
+    syn.add_argument("--seed", type=int, default=0)
+    syn.add_argument("--height", type=int, default=224)
+    syn.add_argument("--width", type=int, default=224)
+    syn.add_argument("--quiet", action="store_true")
+    syn.set_defaults(func=_cmd_synth)
     return p
 
 

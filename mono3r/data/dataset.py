@@ -1,0 +1,226 @@
+"""On-disk training data and a DUSt3R-style pair loader.
+
+Layout written by :func:`write_dataset` (close to the preprocessed DUSt3R training sets)::
+
+    DIR/index.json                      format, scenes (name, kind, seed, views, size)
+    DIR/<scene>/scene.json              difficulty, materials, surface classes
+    DIR/<scene>/rgb/000000.png          8-bit RGB
+    DIR/<scene>/depth/000000.png        16-bit, depth = value * depth_scale (metres), 0 = invalid
+    DIR/<scene>/labels/000000.png       8-bit surface class (mono3r.data.synthetic.SURFACE_CLASSES)
+    DIR/<scene>/cam/000000.npz          camera_intrinsics (3,3) px, camera_pose (4,4) cam2world, depth_scale
+
+Conventions: OpenCV cameras, pixel centres at +0.5, metres.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import PIL.Image
+import torch
+from tqdm.auto import tqdm
+
+from ..checkpoints.state_dict import atomic_write
+from .synthetic import SyntheticView, render_scene
+
+FORMAT = "mono3r-synthetic-v1"
+
+
+def _png(arr: np.ndarray, path: Path):
+    atomic_write(path, lambda tmp: PIL.Image.fromarray(arr).save(tmp, format="PNG"))
+
+
+def write_scene(views: list[SyntheticView], folder: Path) -> None:
+    for sub in ("rgb", "depth", "labels", "cam"):
+        (folder / sub).mkdir(parents=True, exist_ok=True)
+    for k, v in enumerate(views):
+        stem = f"{k:06d}"
+        dmax = float(v.depth.max())
+        scale = dmax / 65535 if dmax > 0 else 1.0
+        _png(v.image, folder / "rgb" / f"{stem}.png")
+        _png(np.round(v.depth / scale).astype(np.uint16), folder / "depth" / f"{stem}.png")
+        _png(v.labels, folder / "labels" / f"{stem}.png")
+
+        def cam(tmp, v=v, scale=scale):
+            with open(tmp, "wb") as f:
+                np.savez(f, camera_intrinsics=v.K, camera_pose=v.cam2world, depth_scale=np.float64(scale))
+
+        atomic_write(folder / "cam" / f"{stem}.npz", cam)
+    meta = dict(views[0].meta)
+    meta["surface_classes"] = {str(k): n for k, n in meta.get("surface_classes", {}).items()}
+    atomic_write(folder / "scene.json", lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=2)))
+
+
+def write_dataset(
+    out, scenes: int, views: int, kind: str = "indoor", seed: int = 0, size=(224, 224), progress: bool = True
+) -> Path:
+    """Render and write ``scenes`` scenes of ``views`` views each; returns the index path."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    kinds = ["indoor", "object", "outdoor"] if kind == "mixed" else [kind]
+    index = {"format": FORMAT, "size": list(size), "scenes": []}
+    for s in tqdm(range(scenes), desc="synthesise scenes", disable=not progress, unit="scene"):
+        k = kinds[s % len(kinds)]
+        name = f"scene_{s:06d}"
+        vs = render_scene(k, n_views=views, size=size, seed=seed + s)
+        write_scene(vs, out / name)
+        index["scenes"].append({"name": name, "kind": k, "seed": seed + s, "views": views})
+    return atomic_write(out / "index.json", lambda tmp: Path(tmp).write_text(json.dumps(index, indent=2)))
+
+
+def load_view(scene_dir: Path, k: int) -> dict:
+    """One stored view as arrays: image, depth (metres), valid, labels, K, cam2world."""
+    stem = f"{k:06d}"
+    cam = np.load(scene_dir / "cam" / f"{stem}.npz")
+    depth = np.asarray(PIL.Image.open(scene_dir / "depth" / f"{stem}.png")).astype(np.float64) * float(
+        cam["depth_scale"]
+    )
+    labels_path = scene_dir / "labels" / f"{stem}.png"
+    return {
+        "image": np.asarray(PIL.Image.open(scene_dir / "rgb" / f"{stem}.png").convert("RGB")),
+        "depth": depth.astype(np.float32),
+        "valid": depth > 0,
+        "labels": np.asarray(PIL.Image.open(labels_path)) if labels_path.exists() else None,
+        "K": cam["camera_intrinsics"].astype(np.float64),
+        "cam2world": cam["camera_pose"].astype(np.float64),
+    }
+
+
+def overlap(a: dict, b: dict, stride: int = 8) -> float:
+    """Fraction of ``a``'s valid pixels (sub-sampled) visible in ``b`` with consistent depth."""
+    h, w = a["depth"].shape
+    vv, uu = np.mgrid[0:h:stride, 0:w:stride]
+    d = a["depth"][vv, uu]
+    ok = a["valid"][vv, uu]
+    if not ok.any():
+        return 0.0
+    cam = np.stack([(uu + 0.5 - a["K"][0, 2]) / a["K"][0, 0] * d, (vv + 0.5 - a["K"][1, 2]) / a["K"][1, 1] * d, d], -1)
+    world = cam[ok] @ a["cam2world"][:3, :3].T + a["cam2world"][:3, 3]
+    w2c = np.linalg.inv(b["cam2world"])
+    pb = world @ w2c[:3, :3].T + w2c[:3, 3]
+    z = pb[:, 2]
+    front = z > 1e-6
+    u = pb[:, 0] / np.where(front, z, 1) * b["K"][0, 0] + b["K"][0, 2]
+    v = pb[:, 1] / np.where(front, z, 1) * b["K"][1, 1] + b["K"][1, 2]
+    inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    ui, vi = np.clip(u.astype(int), 0, w - 1), np.clip(v.astype(int), 0, h - 1)
+    consistent = inside & (np.abs(b["depth"][vi, ui] - z) < 0.05 * z)
+    return float(consistent.mean())
+
+
+def crop_rescale(view: dict, out_hw: tuple[int, int], scale: float, rng) -> dict:
+    """Rescale so the image covers ``out_hw`` (times ``scale`` >= 1), then random-crop; K follows.
+
+    Pixel centres at +0.5: scaling by ``s`` maps ``fx, cx`` to ``s fx, s cx``; a crop at
+    ``(left, top)`` subtracts them from ``cx, cy``. Depth and labels use nearest resampling.
+    """
+    h, w = view["depth"].shape
+    oh, ow = out_hw
+    s = max(oh / h, ow / w) * scale
+    nh, nw = max(oh, int(np.ceil(h * s))), max(ow, int(np.ceil(w * s)))
+    sx, sy = nw / w, nh / h
+    img = PIL.Image.fromarray(view["image"])
+    if (nh, nw) != (h, w):
+        img = img.resize((nw, nh), PIL.Image.LANCZOS if sx < 1 else PIL.Image.BICUBIC)
+        depth = np.asarray(PIL.Image.fromarray(view["depth"]).resize((nw, nh), PIL.Image.NEAREST))
+        labels = (
+            None
+            if view["labels"] is None
+            else np.asarray(PIL.Image.fromarray(view["labels"]).resize((nw, nh), PIL.Image.NEAREST))
+        )
+    else:
+        depth, labels = view["depth"], view["labels"]
+    top, left = int(rng.integers(0, nh - oh + 1)), int(rng.integers(0, nw - ow + 1))
+    K = view["K"].copy()
+    K[0] *= sx
+    K[1] *= sy
+    K[0, 2] -= left
+    K[1, 2] -= top
+    img = np.asarray(img)[top : top + oh, left : left + ow]
+    depth = depth[top : top + oh, left : left + ow]
+    return {
+        **view,
+        "image": img,
+        "depth": depth,
+        "valid": depth > 0,
+        "K": K,
+        "labels": None if labels is None else labels[top : top + oh, left : left + ow],
+    }
+
+
+def color_jitter(img: np.ndarray, rng, strength: float = 0.3) -> np.ndarray:
+    x = img.astype(np.float64) / 255
+    x = x * rng.uniform(1 - strength, 1 + strength)  # brightness
+    m = x.mean()
+    x = (x - m) * rng.uniform(1 - strength, 1 + strength) + m  # contrast
+    g = x.mean(-1, keepdims=True)
+    x = (x - g) * rng.uniform(1 - strength, 1 + strength) + g  # saturation
+    return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+class PairDataset(torch.utils.data.Dataset):
+    """Training pairs from a written dataset, as DUSt3R's datasets yield them.
+
+    Pairs are the view pairs of each scene whose overlap lies in ``overlap_range``. Each item is
+    ``(view1, view2)``: dicts with ``img (3, H, W)`` in [-1, 1], ``depthmap``, ``camera_intrinsics``,
+    ``camera_pose`` (cam2world), ``pts3d`` (world, (H, W, 3)), ``valid_mask``, ``true_shape``,
+    ``labels``, ``instance``.
+    """
+
+    def __init__(
+        self,
+        root,
+        resolution=(224, 224),
+        overlap_range=(0.1, 1.0),
+        scale_range=(1.0, 1.3),
+        jitter: bool = True,
+        seed: int = 0,
+    ):
+        self.root = Path(root)
+        index_path = self.root / "index.json"
+        if not index_path.is_file():
+            raise FileNotFoundError(f"{index_path}: no dataset index (write one with `mono3r synth`)")
+        index = json.loads(index_path.read_text())
+        if index.get("format") != FORMAT:
+            raise ValueError(f"{index_path}: format {index.get('format')!r}, expected {FORMAT!r}")
+        self.resolution, self.scale_range, self.jitter, self.seed = tuple(resolution), scale_range, jitter, seed
+        self.pairs = []
+        for sc in index["scenes"]:
+            d = self.root / sc["name"]
+            views = [load_view(d, k) for k in range(sc["views"])]
+            for i in range(len(views)):
+                for j in range(len(views)):
+                    if i != j and overlap_range[0] <= overlap(views[i], views[j]) <= overlap_range[1]:
+                        self.pairs.append((sc["name"], i, j))
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def _view(self, scene: str, k: int, rng) -> dict:
+        v = crop_rescale(load_view(self.root / scene, k), self.resolution, rng.uniform(*self.scale_range), rng)
+        img = color_jitter(v["image"], rng) if self.jitter else v["image"]
+        h, w = v["depth"].shape
+        vv, uu = np.mgrid[0:h, 0:w]
+        d = v["depth"].astype(np.float64)
+        cam = np.stack(
+            [(uu + 0.5 - v["K"][0, 2]) / v["K"][0, 0] * d, (vv + 0.5 - v["K"][1, 2]) / v["K"][1, 1] * d, d], -1
+        )
+        pts = cam @ v["cam2world"][:3, :3].T + v["cam2world"][:3, 3]
+        return {
+            "img": torch.from_numpy(img.copy()).permute(2, 0, 1).float() / 127.5 - 1,
+            "depthmap": torch.from_numpy(v["depth"].copy()),
+            "camera_intrinsics": torch.from_numpy(v["K"]).float(),
+            "camera_pose": torch.from_numpy(v["cam2world"]).float(),
+            "pts3d": torch.from_numpy(pts).float(),
+            "valid_mask": torch.from_numpy(v["valid"].copy()),
+            "true_shape": torch.tensor([h, w]),
+            "labels": None if v["labels"] is None else torch.from_numpy(v["labels"].copy()),
+            "instance": f"{scene}/{k}",
+        }
+
+    def __getitem__(self, idx: int):
+        scene, i, j = self.pairs[idx]
+        rng = np.random.default_rng((self.seed, idx))
+        return self._view(scene, i, rng), self._view(scene, j, rng)
