@@ -43,10 +43,8 @@ def main():
     for _, b in model.named_buffers():
         b.fill_(0.5)
     torch.nn.init.normal_(model.refiner.delta_head[-1].weight, std=1e-3)
-    if args.dtype == "bf16":
-        model = model.to(torch.bfloat16)
     model.eval()
-    print(f"weights loaded: peak RSS {peak_rss_gb():.2f} GB ({args.dtype} weights)")
+    print(f"weights loaded (fp32; --dtype bf16 runs bf16 autocast): peak RSS {peak_rss_gb():.2f} GB")
     images = torch.rand(args.views, 3, 224, 224) * 2 - 1
     pairs = make_pairs(args.views, "complete")
     timings = {}

@@ -213,7 +213,8 @@ def lower_median(x: np.ndarray, axis: int = 0):
 def spann3r_normalize(pred_cam1, gt_world, gt_c2w, valid):
     """Spann3R / CUT3R evaluation normalisation (before their ICP): GT into camera 1, median-z
     shifts removed separately, prediction scaled by the ratio of median distances to the
-    per-axis median centre (medians as ``torch.median``: the lower middle value), shifts restored, both moved to the world with camera 1's pose.
+    per-axis median centre (medians as ``torch.median``: the lower middle value), shifts
+    restored, both moved to the world with camera 1's pose.
 
     ``pred_cam1, gt_world (V, H, W, 3)``, ``gt_c2w (V, 4, 4)``, ``valid (V, H, W)``.
     Returns ``(pred_world, gt_world_roundtrip, info)``.
