@@ -83,6 +83,29 @@ def _cmd_synth(args) -> int:
     return 0
 
 
+def _cmd_eval(args) -> int:
+    from .eval.runner import evaluate
+    from .multiview.reconstruct import load_model
+
+    model = load_model(args.checkpoint, args.mono)
+    summary = evaluate(
+        args.benchmark,
+        args.root,
+        model,
+        args.out,
+        baseline=None if args.baseline == "none" else args.baseline,
+        n_frames=args.frames,
+        seed=args.seed,
+        size=args.size,
+        iters=args.iters,
+        max_sequences=args.max_sequences,
+        progress=not args.quiet,
+    )
+    print((__import__("pathlib").Path(args.out) / "summary.md").read_text())
+    print(f"total {summary['total_time_s']:.1f} s; per-sequence results in {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mono3r", description="Mono3R: monocular cues for geometric 3D reconstruction")
     sub = p.add_subparsers(dest="command", required=True)
@@ -115,6 +138,21 @@ def build_parser() -> argparse.ArgumentParser:
     syn.add_argument("--width", type=int, default=224)
     syn.add_argument("--quiet", action="store_true")
     syn.set_defaults(func=_cmd_synth)
+
+    ev = sub.add_parser("eval", help="evaluate on a benchmark (paper metrics, per-sequence JSON, summary table)")
+    ev.add_argument("--benchmark", required=True, choices=["synthetic", "7scenes", "nrgbd"])
+    ev.add_argument("--root", help="dataset root (not needed for synthetic)")
+    ev.add_argument("--checkpoint", required=True)
+    ev.add_argument("--mono", help="MoGe model.pt (with a DUSt3R checkpoint)")
+    ev.add_argument("--baseline", choices=["dust3r", "none"], default="dust3r")
+    ev.add_argument("--out", required=True)
+    ev.add_argument("--frames", type=int, default=10)
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--size", type=int, default=224)
+    ev.add_argument("--iters", type=int, default=10)
+    ev.add_argument("--max-sequences", type=int)
+    ev.add_argument("--quiet", action="store_true")
+    ev.set_defaults(func=_cmd_eval)
     return p
 
 

@@ -76,30 +76,31 @@ def open_rgb(path: str | Path) -> PIL.Image.Image:
     return im.convert("RGB")
 
 
-def _resize_long_side(img: PIL.Image.Image, long_side: int) -> PIL.Image.Image:
-    current = max(img.size)
+def preprocess_geometry(w: int, h: int, size: int, square_ok: bool = False, patch_size: int = 16):
+    """The resize target ``(W', H')``, filter, and integer crop box ``(l, t, r, b)`` that
+    :func:`preprocess` applies to a ``w x h`` image (also used to crop ground truth alike)."""
+    long_side = round(size * max(w / h, h / w)) if size == 224 else size
+    current = max(w, h)
     interp = PIL.Image.LANCZOS if current > long_side else PIL.Image.BICUBIC
-    new_size = tuple(int(round(s * long_side / current)) for s in img.size)
-    return img.resize(new_size, interp)
+    nw, nh = (int(round(s * long_side / current)) for s in (w, h))
+    cx, cy = nw // 2, nh // 2
+    if size == 224:
+        half = min(cx, cy)
+        box = (cx - half, cy - half, cx + half, cy + half)
+    else:
+        halfw = ((2 * cx) // patch_size) * patch_size / 2
+        halfh = ((2 * cy) // patch_size) * patch_size / 2
+        if not square_ok and nw == nh:
+            halfh = 3 * halfw / 4
+        box = (cx - halfw, cy - halfh, cx + halfw, cy + halfh)
+    # PIL rounds a float crop box; do the same so image and geometry agree.
+    return (nw, nh), interp, tuple(int(round(b)) for b in box)
 
 
 def preprocess(img: PIL.Image.Image, size: int, square_ok: bool = False, patch_size: int = 16) -> PIL.Image.Image:
     """Resize and centre-crop an RGB PIL image as described in the module docstring."""
-    w1, h1 = img.size
-    if size == 224:
-        img = _resize_long_side(img, round(size * max(w1 / h1, h1 / w1)))
-    else:
-        img = _resize_long_side(img, size)
-    w, h = img.size
-    cx, cy = w // 2, h // 2
-    if size == 224:
-        half = min(cx, cy)
-        return img.crop((cx - half, cy - half, cx + half, cy + half))
-    halfw = ((2 * cx) // patch_size) * patch_size / 2
-    halfh = ((2 * cy) // patch_size) * patch_size / 2
-    if not square_ok and w == h:
-        halfh = 3 * halfw / 4
-    return img.crop((cx - halfw, cy - halfh, cx + halfw, cy + halfh))
+    new_size, interp, box = preprocess_geometry(img.width, img.height, size, square_ok, patch_size)
+    return img.resize(new_size, interp).crop(box)
 
 
 def to_tensor(img: PIL.Image.Image) -> torch.Tensor:

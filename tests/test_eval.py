@@ -1,0 +1,110 @@
+"""Benchmark loaders (round trip through the official layouts) and the evaluation runner."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import parity_file
+
+from mono3r.data.synthetic import intrinsics, look_at, make_scene, render_view
+from mono3r.eval.benchmarks import KINECT_K, load_7scenes, load_nrgbd, sample_frames, write_7scenes, write_nrgbd
+
+
+def _views(h, w, K, n=3, seed=2):
+    geo, bounds, diff, rng = make_scene("indoor", seed)
+    light = np.array([0.4, 0.3, 0.85]) / np.linalg.norm([0.4, 0.3, 0.85])
+    poses = [look_at([0.5 * k - 0.5, -1.0, 1.5], [0, 1.0, 1.0]) for k in range(n)]
+    return [render_view(geo, c2w, K, h, w, diff, light) for c2w in poses]
+
+
+def _check_round_trip(views, seq):
+    assert len(seq.frames) == len(views)
+    for v, f in zip(views, seq.frames):
+        fr = f.load()
+        assert np.allclose(fr["cam2world"], v.cam2world, atol=1e-9) and np.allclose(fr["K"], v.K)
+        assert np.array_equal(fr["image"], v.image)
+        # a known 3D point (unprojected from the GT depth of pixel p) reprojects onto p
+        ys, xs = np.nonzero(v.valid)
+        i = len(ys) // 2
+        d = v.depth[ys[i], xs[i]]
+        cam = np.array([(xs[i] + 0.5 - v.K[0, 2]) / v.K[0, 0] * d, (ys[i] + 0.5 - v.K[1, 2]) / v.K[1, 1] * d, d])
+        world = v.cam2world[:3, :3] @ cam + v.cam2world[:3, 3]
+        w2c = np.linalg.inv(fr["cam2world"])
+        pc = w2c[:3, :3] @ world + w2c[:3, 3]
+        uv = pc[:2] / pc[2] * np.diag(fr["K"])[:2] + fr["K"][:2, 2]
+        assert np.abs(uv - [xs[i] + 0.5, ys[i] + 0.5]).max() < 1e-4
+        assert abs(fr["depth"][ys[i], xs[i]] - d) < 1e-3  # millimetre storage
+        assert fr["valid"].sum() == v.valid.sum()
+
+
+def test_7scenes_round_trip(tmp_path):
+    views = _views(480, 640, KINECT_K)
+    write_7scenes(views, tmp_path, "chess", "seq-01")
+    (seq,) = load_7scenes(tmp_path)
+    assert seq.name == "chess/seq-01"
+    _check_round_trip(views, seq)
+
+
+def test_nrgbd_round_trip_converts_opengl_poses(tmp_path):
+    views = _views(48, 64, intrinsics(48, 64, 60))
+    write_nrgbd(views, tmp_path, "breakfast_room")
+    poses_gl = np.loadtxt(tmp_path / "breakfast_room" / "poses.txt").reshape(-1, 4, 4)
+    assert not np.allclose(poses_gl[0], views[0].cam2world)  # stored in OpenGL axes
+    (seq,) = load_nrgbd(tmp_path)
+    _check_round_trip(views, seq)
+
+
+def test_frame_sampling_is_fixed_and_recorded():
+    a = sample_frames(100, 10, 0, "chess/seq-01")
+    assert a == sample_frames(100, 10, 0, "chess/seq-01") and len(set(a)) == 10
+    assert a != sample_frames(100, 10, 0, "fire/seq-01") and a != sample_frames(100, 10, 1, "chess/seq-01")
+    assert sample_frames(4, 10, 0, "x") == [0, 1, 2, 3]
+
+
+def test_missing_dataset_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no 7Scenes sequences"):
+        load_7scenes(tmp_path)
+
+
+def test_eval_synthetic_end_to_end(tmp_path, capsys):
+    from mono3r.cli import main
+
+    args = [
+        "eval",
+        "--benchmark",
+        "synthetic",
+        "--checkpoint",
+        str(parity_file("dust3r", "models", "tiny_dpt.pth")),
+        "--mono",
+        str(parity_file("moge", "tiny_v1", "model.pt")),
+        "--out",
+        str(tmp_path),
+        "--frames",
+        "3",
+        "--max-sequences",
+        "2",
+        "--size",
+        "64",
+        "--iters",
+        "3",
+        "--quiet",
+    ]
+    assert main(args) == 0
+    table = (tmp_path / "summary.md").read_text().splitlines()
+    assert table[0].startswith("| Dataset | Method | mAA30") and len(table) == 5  # header, rule, 2 methods, Δ
+    per = {m: sorted((tmp_path / m).glob("*.json")) for m in ("mono3r", "dust3r")}
+    assert all(len(v) == 2 for v in per.values())
+    frames = json.loads((tmp_path / "frames" / "indoor-textureless.json").read_text())
+    assert len(frames["frame_ids"]) == 3 and frames["seed"] == 0
+    # the Δ row is computed from the per-sequence files
+    mean = {m: np.mean([json.loads(f.read_text())["metrics"]["acc_mean"] for f in fs]) for m, fs in per.items()}
+    rows = {r.split(",")[1]: r.split(",") for r in (tmp_path / "summary.csv").read_text().splitlines()[1:]}
+    col = (tmp_path / "summary.csv").read_text().splitlines()[0].split(",").index("acc_mean")
+    assert abs(float(rows["Δ"][col]) - (mean["mono3r"] - mean["dust3r"])) < 1e-6
+    # resumable: a finished sequence is not recomputed
+    stamp = per["mono3r"][0].stat().st_mtime_ns
+    assert main(args) == 0
+    assert per["mono3r"][0].stat().st_mtime_ns == stamp
+    assert "Ours (Mono3R)" in capsys.readouterr().out
