@@ -115,7 +115,7 @@ def load_nrgbd(root) -> list[Sequence]:
             if not np.isfinite(poses[k]).all():
                 continue  # NRGBD marks frames without a pose with nan
 
-            def load(k=k, scene=scene):
+            def load(k=k, scene=scene, focal=focal, poses=poses):
                 img = np.asarray(PIL.Image.open(scene / "images" / f"img{k}.png").convert("RGB"))
                 h, w = img.shape[:2]
                 depth = _png16(scene / "depth" / f"depth{k}.png") / 1000
