@@ -108,3 +108,13 @@ def test_eval_synthetic_end_to_end(tmp_path, capsys):
     assert main(args) == 0
     assert per["mono3r"][0].stat().st_mtime_ns == stamp
     assert "Ours (Mono3R)" in capsys.readouterr().out
+
+
+def test_nrgbd_scenes_keep_their_own_intrinsics(tmp_path):
+    a = _views(48, 64, intrinsics(48, 64, 60), n=2)
+    b = _views(48, 64, intrinsics(48, 64, 80), n=2, seed=3)
+    write_nrgbd(a, tmp_path, "a_scene")
+    write_nrgbd(b, tmp_path, "b_scene")
+    sa, sb = load_nrgbd(tmp_path)
+    assert np.allclose(sa.frames[0].load()["K"], a[0].K) and np.allclose(sb.frames[1].load()["K"], b[1].K)
+    assert np.allclose(sa.frames[1].load()["cam2world"], a[1].cam2world)
