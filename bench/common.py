@@ -9,10 +9,13 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 
-def matmul_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
-    """Median GFLOP/s of an ``n x n`` matmul in ``dtype`` on this machine, right now."""
-    a = torch.randn(n, n).to(dtype)
-    b = torch.randn(n, n).to(dtype)
+def matmul_gflops(
+    dtype: torch.dtype, n: int = 2048, reps: int = 10, m: int | None = None, k: int | None = None
+) -> float:
+    """Median GFLOP/s of an ``(m x k) @ (k x n)`` matmul in ``dtype`` (square ``n`` by default)."""
+    m, k = m or n, k or n
+    a = torch.randn(m, k).to(dtype)
+    b = torch.randn(k, n).to(dtype)
     for _ in range(3):
         a @ b
     times = []
@@ -20,7 +23,23 @@ def matmul_gflops(dtype: torch.dtype, n: int = 2048, reps: int = 10) -> float:
         t = time.perf_counter()
         a @ b
         times.append(time.perf_counter() - t)
-    return 2 * n**3 / statistics.median(times) / 1e9
+    return 2 * m * k * n / statistics.median(times) / 1e9
+
+
+def machine_rates() -> dict:
+    """fp32 / bf16 matmul rates: square 2048^3, and ViT-L-shaped (392 tokens x 1024 -> 4096)."""
+    return {
+        ("fp32", "square"): matmul_gflops(torch.float32),
+        ("bf16", "square"): matmul_gflops(torch.bfloat16),
+        ("fp32", "vit"): matmul_gflops(torch.float32, n=4096, m=392, k=1024, reps=20),
+        ("bf16", "vit"): matmul_gflops(torch.bfloat16, n=4096, m=392, k=1024, reps=20),
+    }
+
+
+def rate_line(rates: dict, mode: str, achieved: float) -> str:
+    kind = "fp32" if mode == "fp32" else "bf16"
+    sq, vit = rates[(kind, "square")], rates[(kind, "vit")]
+    return f"= {100 * achieved / sq:5.1f}% of {kind} square matmul, {100 * achieved / vit:5.1f}% of ViT-shaped"
 
 
 def timeit(fn, reps: int = 3, warmup: int = 1) -> float:

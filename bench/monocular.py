@@ -12,7 +12,7 @@ import argparse
 import contextlib
 
 import torch
-from common import count_flops, matmul_gflops, rel_err, timeit
+from common import count_flops, machine_rates, rate_line, rel_err, timeit
 
 from mono3r.models.monocular import MoGeV1
 
@@ -37,17 +37,25 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    mm32, mm16 = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16)
-    print(f"threads={args.threads}  matmul fp32 {mm32:.0f} GFLOP/s  bf16 {mm16:.0f} GFLOP/s")
+    rates = machine_rates()
+    print(
+        f"threads={args.threads}  matmul GFLOP/s: fp32 square {rates[('fp32', 'square')]:.0f}, ViT-shaped "
+        f"{rates[('fp32', 'vit')]:.0f}; bf16 square {rates[('bf16', 'square')]:.0f}, ViT-shaped "
+        f"{rates[('bf16', 'vit')]:.0f}"
+    )
     model = MoGeV1(**VITL_V1).eval()
     x = torch.rand(1, 3, 224, 224)
     cases = [("224x224, 256 tokens", 256)]
     if not args.skip_default:
         cases.append(("224x224, level 9 (2551 tokens)", model.tokens_for_level(9)))
-    for name, tokens in cases:
-        res = {}
-        for mode in ("fp32", "bf16"):
-            ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if mode == "bf16" else contextlib.nullcontext
+    res = {}
+    for mode in ("fp32", "bf16-autocast", "bf16-weights"):
+        if mode == "bf16-weights":
+            model.half_precision_(torch.bfloat16)
+        ctx = (
+            (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if mode == "bf16-autocast" else contextlib.nullcontext
+        )
+        for name, tokens in cases:
 
             def run(ctx=ctx, tokens=tokens):
                 with torch.inference_mode(), ctx():
@@ -55,19 +63,20 @@ def main():
 
             flops = count_flops(run)
             sec = timeit(run, reps=args.reps if tokens <= 256 else 1)
-            res[mode] = run()
+            res[(mode, name)] = run()
             rate = flops / sec / 1e9
-            roof = mm32 if mode == "fp32" else mm16
             print(
-                f"{name:32s} {mode}: {sec:7.3f} s  {flops / 1e9:7.1f} GFLOP  {rate:6.1f} GFLOP/s = "
-                f"{100 * rate / roof:5.1f}% of {mode} matmul"
+                f"{name:32s} {mode:13s}: {sec:7.3f} s  {flops / 1e9:7.1f} GFLOP  {rate:6.1f} GFLOP/s "
+                f"{rate_line(rates, mode, rate)}"
             )
-        a, b = res["bf16"], res["fp32"]
-        flips = ((a.mask > 0.5) != (b.mask > 0.5)).float().mean().item()
-        print(
-            f"{'':32s} bf16 vs fp32: points {rel_err(a.points, b.points):.2e}  feature "
-            f"{rel_err(a.feature, b.feature):.2e}  mask flips {100 * flips:.3f}%"
-        )
+    for name, _ in cases:
+        for mode in ("bf16-autocast", "bf16-weights"):
+            a, b = res[(mode, name)], res[("fp32", name)]
+            flips = ((a.mask > 0.5) != (b.mask > 0.5)).float().mean().item()
+            print(
+                f"{name:32s} {mode} vs fp32: points {rel_err(a.points, b.points):.2e}  feature "
+                f"{rel_err(a.feature, b.feature):.2e}  mask flips {100 * flips:.3f}%"
+            )
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ from pairwise import LARGE
 
 from mono3r.models import MoGeV1, Mono3R, PairwiseConfig, PairwiseNet
 from mono3r.multiview import global_align, make_pairs, run_pairs
-from mono3r.multiview.inference import autocast_context
 
 
 def peak_rss_gb() -> float:
@@ -37,6 +36,8 @@ def main():
     torch.manual_seed(0)
     with torch.device("meta"):
         model = Mono3R(PairwiseNet(PairwiseConfig(**LARGE, img_size=(512, 512), head_type="dpt")), MoGeV1(**VITL_V1))
+    if args.dtype == "bf16":
+        model.half_precision_(torch.bfloat16)  # transformer weights allocated in bf16 directly
     model = model.to_empty(device="cpu")
     for p in model.parameters():
         torch.nn.init.normal_(p, std=0.02)
@@ -44,20 +45,15 @@ def main():
         b.fill_(0.5)
     torch.nn.init.normal_(model.refiner.delta_head[-1].weight, std=1e-3)
     model.eval()
-    print(f"weights loaded (fp32; --dtype bf16 runs bf16 autocast): peak RSS {peak_rss_gb():.2f} GB")
+    print(
+        f"weights loaded ({args.dtype}; bf16 = transformer weights in bf16, heads and refiner fp32): "
+        f"peak RSS {peak_rss_gb():.2f} GB"
+    )
     images = torch.rand(args.views, 3, 224, 224) * 2 - 1
     pairs = make_pairs(args.views, "complete")
     timings = {}
     t = time.perf_counter()
-    pred = run_pairs(
-        model,
-        images.to(next(model.parameters()).dtype),
-        pairs,
-        batch_size=args.batch_size,
-        dtype=None if args.dtype == "fp32" else "bf16",
-        progress=False,
-        timings=timings,
-    )
+    pred = run_pairs(model, images, pairs, batch_size=args.batch_size, progress=False, timings=timings)
     cached = time.perf_counter() - t
     print(
         f"cached inference, {len(pairs)} pairs: {cached:.1f} s  (encode {timings['encode']:.1f} s, "
@@ -66,12 +62,9 @@ def main():
     # Upstream's way: both images encoded again for every pair (measured on a subset).
     sub = pairs[: args.reencode_pairs]
     t = time.perf_counter()
-    with torch.no_grad(), autocast_context(torch.device("cpu"), None if args.dtype == "fp32" else "bf16"):
+    with torch.no_grad():
         for i, j in sub:
-            model(
-                images[i : i + 1].to(next(model.parameters()).dtype),
-                images[j : j + 1].to(next(model.parameters()).dtype),
-            )
+            model(images[i : i + 1], images[j : j + 1])
     per_pair = (time.perf_counter() - t) / len(sub)
     reencode = per_pair * len(pairs)
     print(

@@ -10,7 +10,7 @@ import argparse
 import contextlib
 
 import torch
-from common import count_flops, matmul_gflops, rel_err, timeit
+from common import count_flops, machine_rates, rate_line, rel_err, timeit
 
 from mono3r.models import PairwiseConfig, PairwiseNet
 
@@ -28,15 +28,25 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    mm32 = matmul_gflops(torch.float32)
-    mm16 = matmul_gflops(torch.bfloat16)
-    print(f"threads={args.threads}  matmul fp32 {mm32:.0f} GFLOP/s  bf16 {mm16:.0f} GFLOP/s")
+    rates = machine_rates()
+    print(
+        f"threads={args.threads}  matmul GFLOP/s: fp32 square {rates[('fp32', 'square')]:.0f}, ViT-shaped "
+        f"{rates[('fp32', 'vit')]:.0f}; bf16 square {rates[('bf16', 'square')]:.0f}, ViT-shaped "
+        f"{rates[('bf16', 'vit')]:.0f}"
+    )
     for name, kw, (h, w) in CASES:
         net = PairwiseNet(PairwiseConfig(**kw)).eval()
         x1, x2 = torch.rand(1, 3, h, w) * 2 - 1, torch.rand(1, 3, h, w) * 2 - 1
         results = {}
-        for mode in ("fp32", "bf16"):
-            ctx = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if mode == "bf16" else contextlib.nullcontext
+        # bf16-weights last: it casts the transformer in place (heads stay fp32).
+        for mode in ("fp32", "bf16-autocast", "bf16-weights"):
+            if mode == "bf16-weights":
+                net.half_precision_(torch.bfloat16)
+            ctx = (
+                (lambda: torch.autocast("cpu", dtype=torch.bfloat16))
+                if mode == "bf16-autocast"
+                else contextlib.nullcontext
+            )
 
             def run(ctx=ctx, net=net, x1=x1, x2=x2):
                 with torch.inference_mode(), ctx():
@@ -46,16 +56,16 @@ def main():
             sec = timeit(run, reps=args.reps)
             results[mode] = run()
             rate = flops / sec / 1e9
-            roof = mm32 if mode == "fp32" else mm16
             print(
-                f"{name:46s} {mode}: {sec:6.3f} s/pair  {flops / 1e9:6.1f} GFLOP  "
-                f"{rate:6.1f} GFLOP/s = {100 * rate / roof:5.1f}% of {mode} matmul"
+                f"{name:46s} {mode:13s}: {sec:6.3f} s/pair  {flops / 1e9:6.1f} GFLOP  {rate:6.1f} GFLOP/s "
+                f"{rate_line(rates, mode, rate)}"
             )
-        a, b = results["bf16"], results["fp32"]
-        print(
-            f"{'':46s} bf16 vs fp32: pts1 {rel_err(a.pts1, b.pts1):.2e}  pts2 {rel_err(a.pts2, b.pts2):.2e}  "
-            f"conf1 {rel_err(a.conf1, b.conf1):.2e} (max|diff|/max|fp32|)"
-        )
+        for mode in ("bf16-autocast", "bf16-weights"):
+            a, b = results[mode], results["fp32"]
+            print(
+                f"{'':46s} {mode} vs fp32 (max|diff|/max|fp32|): pts1 {rel_err(a.pts1, b.pts1):.2e}  "
+                f"pts2 {rel_err(a.pts2, b.pts2):.2e}  conf1 {rel_err(a.conf1, b.conf1):.2e}"
+            )
 
 
 if __name__ == "__main__":

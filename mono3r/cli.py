@@ -140,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     syn.set_defaults(func=_cmd_synth)
 
     ev = sub.add_parser("eval", help="evaluate on a benchmark (paper metrics, per-sequence JSON, summary table)")
-    ev.add_argument("--benchmark", required=True, choices=["synthetic", "7scenes", "nrgbd"])
+    ev.add_argument("--benchmark", required=True, choices=["synthetic", "7scenes", "nrgbd", "dtu", "eth3d", "tnt"])
     ev.add_argument("--root", help="dataset root (not needed for synthetic)")
     ev.add_argument("--checkpoint", required=True)
     ev.add_argument("--mono", help="MoGe model.pt (with a DUSt3R checkpoint)")

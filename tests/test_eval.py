@@ -118,3 +118,69 @@ def test_nrgbd_scenes_keep_their_own_intrinsics(tmp_path):
     sa, sb = load_nrgbd(tmp_path)
     assert np.allclose(sa.frames[0].load()["K"], a[0].K) and np.allclose(sb.frames[1].load()["K"], b[1].K)
     assert np.allclose(sa.frames[1].load()["cam2world"], a[1].cam2world)
+
+
+def test_dtu_round_trip_in_millimetres(tmp_path):
+    from mono3r.eval.benchmarks import load_dtu, write_dtu
+
+    views = _views(48, 64, intrinsics(48, 64, 60), n=11)
+    write_dtu(views, tmp_path, scan=1)
+    (seq,) = load_dtu(tmp_path)
+    assert seq.units == "mm" and [f.name for f in seq.frames] == ["00000000", "00000005", "00000010"]
+    fr, v = seq.frames[1].load(), views[5]
+    mm = v.cam2world.copy()
+    mm[:3, 3] *= 1000
+    assert np.allclose(fr["cam2world"], mm, atol=1e-6) and np.allclose(fr["K"], v.K)
+    ys, xs = np.nonzero(v.valid)
+    i = len(ys) // 3
+    d = fr["depth"][ys[i], xs[i]]
+    assert abs(d - 1000 * v.depth[ys[i], xs[i]]) < 1e-2
+    cam = np.array(
+        [(xs[i] + 0.5 - fr["K"][0, 2]) / fr["K"][0, 0] * d, (ys[i] + 0.5 - fr["K"][1, 2]) / fr["K"][1, 1] * d, d]
+    )
+    world = fr["cam2world"][:3, :3] @ cam + fr["cam2world"][:3, 3]
+    w2c = np.linalg.inv(fr["cam2world"])
+    pc = w2c[:3, :3] @ world + w2c[:3, 3]
+    assert np.abs(pc[:2] / pc[2] * np.diag(fr["K"])[:2] + fr["K"][:2, 2] - [xs[i] + 0.5, ys[i] + 0.5]).max() < 1e-4
+
+
+def test_eth3d_and_tnt_round_trip(tmp_path):
+    from mono3r.eval.benchmarks import load_eth3d, load_tnt, write_eth3d, write_tnt
+
+    views = _views(48, 64, intrinsics(48, 64, 70))
+    write_eth3d(views, tmp_path / "eth3d", "courtyard")
+    (seq,) = load_eth3d(tmp_path / "eth3d")
+    _check_round_trip(views, seq)
+    write_tnt(views, tmp_path / "tnt", "Family")
+    (seq,) = load_tnt(tmp_path / "tnt")
+    fr = seq.frames[2].load()
+    assert np.allclose(fr["cam2world"], views[2].cam2world, atol=1e-9) and not fr["valid"].any()
+
+
+def test_colmap_reader_reads_our_export(tmp_path):
+    from mono3r.io.colmap import read_cameras_txt, read_images_txt
+
+    views = _views(48, 64, intrinsics(48, 64, 70))
+    from mono3r.eval.benchmarks import write_tnt
+
+    write_tnt(views, tmp_path, "s")
+    cams = read_cameras_txt(tmp_path / "s" / "sparse" / "cameras.txt")
+    ims = read_images_txt(tmp_path / "s" / "sparse" / "images.txt")
+    assert len(cams) == 3 and [i["name"] for i in ims] == ["000000.png", "000001.png", "000002.png"]
+    bad = tmp_path / "bad_cameras.txt"
+    bad.write_text("1 OPENCV 64 48 50 50 32 24 0.1 0 0 0\n")
+    with pytest.raises(ValueError, match="distortion"):
+        read_cameras_txt(bad)
+
+
+def test_runner_on_pose_only_benchmark(tmp_path):
+    from mono3r.checkpoints import load_pairwise
+    from mono3r.eval.benchmarks import write_tnt
+    from mono3r.eval.runner import evaluate
+
+    write_tnt(_views(48, 64, intrinsics(48, 64, 70)), tmp_path / "tnt", "Family")
+    model = load_pairwise(parity_file("dust3r", "models", "tiny_linear.pth"))
+    summary = evaluate("tnt", tmp_path / "tnt", model, tmp_path / "out", n_frames=3, size=64, iters=2, progress=False)
+    row = summary["rows"]["dust3r"]
+    assert 0 <= row["mAA@30"] <= 1 and np.isnan(row["acc_mean"]) and "Δ" not in summary["rows"]
+    assert "nan" in (tmp_path / "out" / "summary.md").read_text()

@@ -13,6 +13,17 @@ Layouts (what the loaders expect under ``--root``):
 - **NRGBD** (Neural RGB-D Surface Reconstruction): ``<scene>/images/img{k}.png``,
   ``<scene>/depth/depth{k}.png`` (uint16 millimetres, 0 = invalid), ``<scene>/poses.txt``
   (4 rows per frame, **OpenGL** camera-to-world; converted to OpenCV here), ``<scene>/focal.txt``.
+- **DTU** (MVSNet-style test layout; millimetres, as the field reports it):
+  ``scan{N}/images/{k:08d}.png|jpg``, ``scan{N}/cams/{k:08d}_cam.txt`` (MVSNet camera file:
+  ``extrinsic`` + 4x4 world-to-camera, ``intrinsic`` + 3x3), ``scan{N}/depths/{k:08d}.pfm``
+  (float depth, mm, 0 = invalid), ``scan{N}/masks/{k:08d}.png`` (object mask, optional). The 22
+  test scans are used when present; frames are every 5th view (0, 5, ..., 45: 10 frames).
+- **ETH3D** (high-res multi-view, undistorted DSLR): ``<scene>/images/dslr_images_undistorted/*.JPG``,
+  ``<scene>/dslr_calibration_undistorted/{cameras,images}.txt`` (COLMAP text) and
+  ``<scene>/ground_truth_depth/dslr_images/<name>`` (raw little-endian float32, H x W, metres;
+  0 or inf = invalid).
+- **Tanks & Temples**: ``<scene>/images/*.jpg`` and ``<scene>/sparse/{cameras,images}.txt``
+  (COLMAP text). No per-frame depth: pose metrics only.
 - **synthetic**: rendered on the fly by :mod:`mono3r.data.synthetic` with textureless,
   repetitive and thin-structure difficulty, so the table can be produced on any machine.
 """
@@ -143,6 +154,189 @@ def write_nrgbd(views, root, scene: str) -> Path:
     return d
 
 
+# --------------------------------------------------------------------------------- DTU
+DTU_TEST_SCANS = [1, 4, 9, 10, 11, 12, 13, 15, 23, 24, 29, 32, 33, 34, 48, 49, 62, 75, 77, 110, 114, 118]
+
+
+def read_pfm(path) -> np.ndarray:
+    """A single-channel PFM image (top row first)."""
+    with open(path, "rb") as f:
+        header = f.readline().decode("ascii").strip()
+        if header != "Pf":
+            raise ValueError(f"{path}: expected a single-channel PFM ('Pf'), found {header!r}")
+        w, h = (int(v) for v in f.readline().decode("ascii").split())
+        scale = float(f.readline().decode("ascii"))
+        data = np.frombuffer(f.read(), dtype="<f4" if scale < 0 else ">f4", count=w * h)
+    return np.flipud(data.reshape(h, w)).astype(np.float64)
+
+
+def write_pfm(path, arr: np.ndarray) -> None:
+    arr = np.asarray(arr, dtype="<f4")
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            f.write(f"Pf\n{arr.shape[1]} {arr.shape[0]}\n-1\n".encode("ascii"))
+            f.write(np.flipud(arr).tobytes())
+
+    atomic_write(path, write)
+
+
+def read_mvsnet_cam(path) -> tuple[np.ndarray, np.ndarray]:
+    """``(cam2world, K)`` from an MVSNet ``*_cam.txt`` (which stores world-to-camera)."""
+    lines = Path(path).read_text().split("\n")
+    i = lines.index("extrinsic")
+    w2c = np.array([[float(v) for v in lines[i + 1 + r].split()] for r in range(4)])
+    j = lines.index("intrinsic")
+    K = np.array([[float(v) for v in lines[j + 1 + r].split()] for r in range(3)])
+    return np.linalg.inv(w2c), K
+
+
+def load_dtu(root) -> list[Sequence]:
+    root = Path(root)
+    scans = sorted((p for p in root.glob("scan*") if p.is_dir()), key=lambda p: int(p.name[4:]))
+    test = [p for p in scans if int(p.name[4:]) in DTU_TEST_SCANS]
+    seqs = []
+    for scan in test or scans:
+        images = sorted(p for p in (scan / "images").iterdir() if p.suffix.lower() in (".png", ".jpg"))
+        frames = []
+        for img in images[::5]:
+            k = int(img.stem)
+
+            def load(img=img, k=k, scan=scan):
+                c2w, K = read_mvsnet_cam(scan / "cams" / f"{k:08d}_cam.txt")
+                depth = read_pfm(scan / "depths" / f"{k:08d}.pfm")
+                valid = depth > 0
+                mask_path = scan / "masks" / f"{k:08d}.png"
+                if mask_path.exists():
+                    valid &= np.asarray(PIL.Image.open(mask_path).convert("L")) > 127
+                return {
+                    "image": np.asarray(PIL.Image.open(img).convert("RGB")),
+                    "depth": np.where(valid, depth, 0),
+                    "valid": valid,
+                    "K": K,
+                    "cam2world": c2w,
+                }
+
+            frames.append(Frame(img.stem, load))
+        seqs.append(Sequence(scan.name, frames, units="mm"))
+    if not seqs:
+        raise FileNotFoundError(f"{root}: no DTU scans (expected scan<N>/images, cams, depths)")
+    return seqs
+
+
+def write_dtu(views, root, scan: int, unit_scale: float = 1000.0) -> Path:
+    """Synthetic views (metres) in the DTU layout, scaled to millimetres."""
+    d = Path(root) / f"scan{scan}"
+    for sub in ("images", "cams", "depths", "masks"):
+        (d / sub).mkdir(parents=True, exist_ok=True)
+    for k, v in enumerate(views):
+        w2c = np.linalg.inv(v.cam2world)
+        w2c[:3, 3] *= unit_scale
+        txt = "extrinsic\n" + "\n".join(" ".join(f"{x:.12g}" for x in r) for r in w2c) + "\n\nintrinsic\n"
+        txt += "\n".join(" ".join(f"{x:.12g}" for x in r) for r in v.K) + "\n\n425 2.5\n"
+        atomic_write(d / "cams" / f"{k:08d}_cam.txt", lambda t, txt=txt: Path(t).write_text(txt))
+        atomic_write(d / "images" / f"{k:08d}.png", lambda t, v=v: PIL.Image.fromarray(v.image).save(t, format="PNG"))
+        write_pfm(d / "depths" / f"{k:08d}.pfm", np.where(v.valid, v.depth * unit_scale, 0))
+        mask = (v.valid * 255).astype(np.uint8)
+        atomic_write(d / "masks" / f"{k:08d}.png", lambda t, m=mask: PIL.Image.fromarray(m).save(t, format="PNG"))
+    return d
+
+
+# --------------------------------------------------------------------------------- COLMAP-based
+def _write_colmap_text(folder: Path, views, names: list[str]) -> None:
+    from ..io.export import _w2c_quat
+
+    folder.mkdir(parents=True, exist_ok=True)
+    h, w = views[0].depth.shape
+    cams = [
+        f"{k + 1} PINHOLE {w} {h} {v.K[0, 0]:.12g} {v.K[1, 1]:.12g} {v.K[0, 2]:.12g} {v.K[1, 2]:.12g}"
+        for k, v in enumerate(views)
+    ]
+    imgs = []
+    for k, (v, n) in enumerate(zip(views, names)):
+        q, t = _w2c_quat(v.cam2world)
+        imgs += [f"{k + 1} " + " ".join(f"{x:.15g}" for x in (*q, *t)) + f" {k + 1} {n}", ""]
+    atomic_write(folder / "cameras.txt", lambda t: Path(t).write_text("\n".join(cams) + "\n"))
+    atomic_write(folder / "images.txt", lambda t: Path(t).write_text("\n".join(imgs) + "\n"))
+
+
+def _colmap_frames(image_dir: Path, model_dir: Path, depth_fn=None) -> list[Frame]:
+    from ..io.colmap import read_cameras_txt, read_images_txt
+
+    cams = read_cameras_txt(model_dir / "cameras.txt")
+    frames = []
+    for im in sorted(read_images_txt(model_dir / "images.txt"), key=lambda r: r["name"]):
+
+        def load(im=im):
+            img = np.asarray(PIL.Image.open(image_dir / im["name"]).convert("RGB"))
+            h, w = img.shape[:2]
+            depth = depth_fn(im["name"], h, w) if depth_fn else np.zeros((h, w))
+            depth = np.where(np.isfinite(depth), depth, 0)
+            return {
+                "image": img,
+                "depth": depth,
+                "valid": depth > 0,
+                "K": cams[im["camera_id"]]["K"].copy(),
+                "cam2world": im["cam2world"],
+            }
+
+        frames.append(Frame(im["name"], load))
+    return frames
+
+
+def load_eth3d(root) -> list[Sequence]:
+    root = Path(root)
+    seqs = []
+    for scene in sorted(p for p in root.iterdir() if (p / "dslr_calibration_undistorted").is_dir()):
+
+        def depth_fn(name, h, w, scene=scene):
+            path = scene / "ground_truth_depth" / "dslr_images" / Path(name).name
+            return np.fromfile(path, dtype="<f4").reshape(h, w).astype(np.float64)
+
+        seqs.append(
+            Sequence(scene.name, _colmap_frames(scene / "images", scene / "dslr_calibration_undistorted", depth_fn))
+        )
+    if not seqs:
+        raise FileNotFoundError(f"{root}: no ETH3D scenes (expected <scene>/dslr_calibration_undistorted/)")
+    return seqs
+
+
+def write_eth3d(views, root, scene: str) -> Path:
+    d = Path(root) / scene
+    names = [f"dslr_images_undistorted/DSC_{k:04d}.JPG" for k in range(len(views))]
+    (d / "images" / "dslr_images_undistorted").mkdir(parents=True, exist_ok=True)
+    (d / "ground_truth_depth" / "dslr_images").mkdir(parents=True, exist_ok=True)
+    for v, n in zip(views, names):
+        # PNG bytes under the .JPG name keep the test lossless; PIL reads by content.
+        atomic_write(d / "images" / n, lambda t, v=v: PIL.Image.fromarray(v.image).save(t, format="PNG"))
+        depth = np.where(v.valid, v.depth, np.inf).astype("<f4")
+        atomic_write(d / "ground_truth_depth" / "dslr_images" / Path(n).name, lambda t, a=depth: a.tofile(t))
+    _write_colmap_text(d / "dslr_calibration_undistorted", views, names)
+    return d
+
+
+def load_tnt(root) -> list[Sequence]:
+    root = Path(root)
+    seqs = []
+    for scene in sorted(p for p in root.iterdir() if p.is_dir()):
+        model = scene / "sparse" / "0" if (scene / "sparse" / "0" / "images.txt").is_file() else scene / "sparse"
+        if (model / "images.txt").is_file():
+            seqs.append(Sequence(scene.name, _colmap_frames(scene / "images", model)))
+    if not seqs:
+        raise FileNotFoundError(f"{root}: no Tanks & Temples scenes (expected <scene>/sparse/images.txt)")
+    return seqs
+
+
+def write_tnt(views, root, scene: str) -> Path:
+    d = Path(root) / scene
+    names = [f"{k:06d}.png" for k in range(len(views))]
+    (d / "images").mkdir(parents=True, exist_ok=True)
+    for v, n in zip(views, names):
+        atomic_write(d / "images" / n, lambda t, v=v: PIL.Image.fromarray(v.image).save(t, format="PNG"))
+    _write_colmap_text(d / "sparse", views, names)
+    return d
+
+
 # --------------------------------------------------------------------------------- synthetic
 SYNTHETIC_SEQUENCES = [
     ("indoor-textureless", "indoor", {"none": 0.8, "weak": 0.2}),
@@ -181,4 +375,11 @@ def load_synthetic(
     return out
 
 
-LOADERS = {"synthetic": load_synthetic, "7scenes": load_7scenes, "nrgbd": load_nrgbd}
+LOADERS = {
+    "synthetic": load_synthetic,
+    "7scenes": load_7scenes,
+    "nrgbd": load_nrgbd,
+    "dtu": load_dtu,
+    "eth3d": load_eth3d,
+    "tnt": load_tnt,
+}

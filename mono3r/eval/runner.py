@@ -89,7 +89,10 @@ def run_method(model, images: torch.Tensor, gt: list[dict], iters: int, graph: s
     gt_c2w = np.stack([g["cam2world"] for g in gt])
     metrics = pose_metrics(res.cam2world.double().numpy(), gt_c2w)
     valid = np.stack([g["valid"] for g in gt])
-    metrics.update(pointcloud_metrics(res.pts3d.numpy(), np.stack([g["world"] for g in gt]), valid))
+    if valid.sum() >= 3:
+        metrics.update(pointcloud_metrics(res.pts3d.numpy(), np.stack([g["world"] for g in gt]), valid))
+    else:  # pose-only benchmarks (no per-frame depth)
+        metrics.update({k: float("nan") for k in ("acc_mean", "acc_med", "comp_mean", "comp_med")})
     return {"metrics": metrics, "time_s": elapsed, "alignment_loss": res.history[-1]["loss"]}
 
 
@@ -160,7 +163,10 @@ def summarize(out, methods: list[str], benchmark: str) -> dict:
         if not files:
             continue
         per = [json.loads(f.read_text())["metrics"] for f in files]
-        rows[m] = {c: float(np.mean([p[c] for p in per])) for c in COLUMNS}
+        rows[m] = {
+            c: float(np.nanmean([p[c] for p in per])) if not all(np.isnan(p[c]) for p in per) else float("nan")
+            for c in COLUMNS
+        }
         rows[m]["sequences"] = len(per)
     if "mono3r" in rows and "dust3r" in rows:
         rows["Δ"] = {c: rows["mono3r"][c] - rows["dust3r"][c] for c in COLUMNS}

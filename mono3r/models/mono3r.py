@@ -126,6 +126,12 @@ class Mono3R(nn.Module):
 
         return load_mono3r(path).to(device)
 
+    def half_precision_(self, dtype: torch.dtype = torch.bfloat16) -> Mono3R:
+        """Transformer weights of both branches in ``dtype``; heads and refiner stay float32."""
+        self.pairwise.half_precision_(dtype)
+        self.monocular.half_precision_(dtype)
+        return self
+
     def train(self, mode: bool = True):
         super().train(mode)
         self.monocular.eval()  # frozen branch: never in training mode

@@ -99,6 +99,11 @@ class MonocularBase(nn.Module):
     num_tokens_range: tuple[int, int]
     version: int
 
+    def half_precision_(self, dtype: torch.dtype = torch.bfloat16):
+        """Cast the DINOv2 backbone to ``dtype`` in place (the conv heads stay float32)."""
+        (self.backbone if self.version == 1 else self.encoder.backbone).to(dtype)
+        return self
+
     def tokens_for_level(self, resolution_level: int) -> int:
         lo, hi = self.num_tokens_range
         return int(lo + (resolution_level / 9) * (hi - lo))
@@ -209,7 +214,8 @@ class HeadV1(nn.Module):
         img_h, img_w = image_hw
         gh, gw = img_h // 14, img_w // 14
         aspect = img_w / img_h
-        x = sum(proj(t.transpose(1, 2).unflatten(2, (gh, gw))) for proj, (t, _) in zip(self.projects, hidden))
+        dt = self.projects[0].weight.dtype
+        x = sum(proj(t.to(dt).transpose(1, 2).unflatten(2, (gh, gw))) for proj, (t, _) in zip(self.projects, hidden))
         b = x.shape[0]
         for stage in self.upsample_blocks:
             x = stage(torch.cat([x, uv_channels(b, x.shape[-2], x.shape[-1], aspect, x)], dim=1))
@@ -368,10 +374,12 @@ class EncoderV2(nn.Module):
         """Returns summed projected features ``(B, dim_out, rows, cols)`` and the last class token."""
         x = self.preprocess(image, rows, cols)
         hidden = self.backbone.intermediate_layers(x, self.intermediate_layers)
+        dt = self.output_projections[0].weight.dtype
         feats = sum(
-            proj(t.transpose(1, 2).unflatten(2, (rows, cols))) for proj, (t, _) in zip(self.output_projections, hidden)
+            proj(t.to(dt).transpose(1, 2).unflatten(2, (rows, cols)))
+            for proj, (t, _) in zip(self.output_projections, hidden)
         )
-        return feats, hidden[-1][1]
+        return feats, hidden[-1][1].to(dt)
 
 
 class MLP(nn.Sequential):

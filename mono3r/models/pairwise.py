@@ -268,6 +268,7 @@ class PairwiseNet(nn.Module):
     def encode(self, img: torch.Tensor, true_shape: torch.Tensor | None = None) -> PairwiseEncoding:
         """Encode images ``(B, 3, H, W)`` in ``[-1, 1]``."""
         b, _, h, w = img.shape
+        img = img.to(self.patch_embed.proj.weight.dtype)
         if true_shape is None:
             true_shape = torch.tensor([[h, w]], device=img.device).expand(b, 2)
             transposed = None
@@ -312,9 +313,10 @@ class PairwiseNet(nn.Module):
         """Head per orientation group; results in storage layout ``(B, H, W, ...)``."""
         h, w = enc.image_hw
         dev = tokens[0].device.type
-        # Heads always run in float32, as upstream (autocast off; "meta" has no autocast).
+        # Heads run in their own (float32) precision, as upstream: autocast off ("meta" has none).
+        head_dtype = next(head.parameters()).dtype
         with torch.autocast(device_type=dev if dev != "meta" else "cpu", enabled=False):
-            tokens = [t.float() for t in tokens]
+            tokens = [t.to(head_dtype) for t in tokens]
             transposed = enc.transposed
             if transposed is None:
                 raw, feat = head(tokens, (h, w))
@@ -341,6 +343,8 @@ class PairwiseNet(nn.Module):
         tok1, tok2 = self.decode_tokens(enc1, enc2)
         raw1, feat1 = self._run_head(self.downstream_head1, tok1, enc1)
         raw2, feat2 = self._run_head(self.downstream_head2, tok2, enc2)
+        raw1, raw2 = raw1.float(), raw2.float()
+        feat1, feat2 = (f.float() if f is not None else None for f in (feat1, feat2))
         dm, cm = self.cfg.depth_mode, self.cfg.conf_mode
         return PairwiseOutput(
             pts1=postprocess_depth(raw1[..., :3], dm),
@@ -388,6 +392,24 @@ class PairwiseNet(nn.Module):
     ) -> PairwiseOutput:
         """Images ``(B, 3, H, W)`` in ``[-1, 1]``; see the module docstring for conventions."""
         return self.decode(*self.encode_pair(img1, img2, true_shape1, true_shape2))
+
+    def half_precision_(self, dtype: torch.dtype = torch.bfloat16, heads: bool = False) -> PairwiseNet:
+        """Cast encoder and decoder weights to ``dtype`` in place; the heads stay float32 (as
+        upstream runs them) unless ``heads``. Faster and half the memory of autocast, which
+        re-casts float32 weights on every call. Outputs are always float32."""
+        mods = [
+            self.patch_embed,
+            self.enc_blocks,
+            self.enc_norm,
+            self.decoder_embed,
+            self.dec_blocks,
+            self.dec_blocks2,
+            self.dec_norm,
+        ]
+        for m in mods + ([self.downstream_head1, self.downstream_head2] if heads else []):
+            m.to(dtype)
+        self.mask_token.data = self.mask_token.data.to(dtype)
+        return self
 
     def num_parameters(self) -> int:
         """Unique parameters (aliased DPT convs counted once)."""

@@ -70,6 +70,11 @@ def reconstruct(
         if checkpoint is None:
             raise ValueError("reconstruct needs a checkpoint (or a model)")
         model = load_model(checkpoint, mono)
+        if dtype in ("bf16", "fp16"):
+            # Our own copy: cast the transformer weights once (heads stay float32) instead of
+            # autocast, which re-casts every weight on every call.
+            model.half_precision_(torch.bfloat16 if dtype == "bf16" else torch.float16)
+            dtype = None
     pairwise = model.pairwise if isinstance(model, Mono3R) else model
     trained = max(pairwise.cfg.img_size)
     if trained in (224, 512) and size > trained:
