@@ -87,6 +87,12 @@ def test_outputs_open_in_their_readers(reconstruction):
     for name in ("im0_depth_preview.png", "im0_conf.png", "im0_conf_preview.png"):
         assert PIL.Image.open(out / "depth" / name).size == (64, 48)
     assert not list(out.rglob(".*tmp"))
+    import os
+    import stat
+
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE((out / "points.ply").stat().st_mode) == 0o666 & ~umask
 
 
 def test_scene_round_trip_and_consistency(reconstruction):

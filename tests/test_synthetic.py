@@ -71,7 +71,7 @@ def test_dataset_round_trip_and_pairs(tmp_path):
     # the cropped intrinsics are right: world points of the crop reproject into the uncropped view
     from mono3r.data.dataset import load_view
 
-    scene, i, _ = ds.pairs[0]
+    (scene, i), _ = ds.pairs[0]
     full = load_view(tmp_path / scene, i)
     pts = v1["pts3d"].numpy().reshape(-1, 3)[v1["valid_mask"].numpy().reshape(-1)]
     w2c = np.linalg.inv(full["cam2world"])

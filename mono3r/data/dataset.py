@@ -160,46 +160,30 @@ def color_jitter(img: np.ndarray, rng, strength: float = 0.3) -> np.ndarray:
     return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
 
 
-class PairDataset(torch.utils.data.Dataset):
-    """Training pairs from a written dataset, as DUSt3R's datasets yield them.
-
-    Pairs are the view pairs of each scene whose overlap lies in ``overlap_range``. Each item is
-    ``(view1, view2)``: dicts with ``img (3, H, W)`` in [-1, 1], ``depthmap``, ``camera_intrinsics``,
+class ViewPairDataset(torch.utils.data.Dataset):
+    """Training pairs ``(view1, view2)`` as DUSt3R's datasets yield them, from any pair list and
+    view loader. Each view: ``img (3, H, W)`` in [-1, 1], ``depthmap``, ``camera_intrinsics``,
     ``camera_pose`` (cam2world), ``pts3d`` (world, (H, W, 3)), ``valid_mask``, ``true_shape``,
-    ``labels``, ``instance``.
-    """
+    ``labels`` (or None), ``instance``. Crops/rescales keep the intrinsics exact."""
 
     def __init__(
         self,
-        root,
+        pairs: list,
+        load,
         resolution=(224, 224),
-        overlap_range=(0.1, 1.0),
         scale_range=(1.0, 1.3),
         jitter: bool = True,
         seed: int = 0,
+        name: str = "pairs",
     ):
-        self.root = Path(root)
-        index_path = self.root / "index.json"
-        if not index_path.is_file():
-            raise FileNotFoundError(f"{index_path}: no dataset index (write one with `mono3r synth`)")
-        index = json.loads(index_path.read_text())
-        if index.get("format") != FORMAT:
-            raise ValueError(f"{index_path}: format {index.get('format')!r}, expected {FORMAT!r}")
+        self.pairs, self._load, self.name = list(pairs), load, name
         self.resolution, self.scale_range, self.jitter, self.seed = tuple(resolution), scale_range, jitter, seed
-        self.pairs = []
-        for sc in index["scenes"]:
-            d = self.root / sc["name"]
-            views = [load_view(d, k) for k in range(sc["views"])]
-            for i in range(len(views)):
-                for j in range(len(views)):
-                    if i != j and overlap_range[0] <= overlap(views[i], views[j]) <= overlap_range[1]:
-                        self.pairs.append((sc["name"], i, j))
 
     def __len__(self) -> int:
         return len(self.pairs)
 
-    def _view(self, scene: str, k: int, rng) -> dict:
-        v = crop_rescale(load_view(self.root / scene, k), self.resolution, rng.uniform(*self.scale_range), rng)
+    def _view(self, key, rng) -> dict:
+        v = crop_rescale(self._load(key), self.resolution, rng.uniform(*self.scale_range), rng)
         img = color_jitter(v["image"], rng) if self.jitter else v["image"]
         h, w = v["depth"].shape
         vv, uu = np.mgrid[0:h, 0:w]
@@ -216,11 +200,56 @@ class PairDataset(torch.utils.data.Dataset):
             "pts3d": torch.from_numpy(pts).float(),
             "valid_mask": torch.from_numpy(v["valid"].copy()),
             "true_shape": torch.tensor([h, w]),
-            "labels": None if v["labels"] is None else torch.from_numpy(v["labels"].copy()),
-            "instance": f"{scene}/{k}",
+            "labels": None if v.get("labels") is None else torch.from_numpy(v["labels"].copy()),
+            "instance": f"{self.name}/{key}",
         }
 
     def __getitem__(self, idx: int):
-        scene, i, j = self.pairs[idx]
+        a, b = self.pairs[idx]
         rng = np.random.default_rng((self.seed, idx))
-        return self._view(scene, i, rng), self._view(scene, j, rng)
+        return self._view(a, rng), self._view(b, rng)
+
+
+class PairDataset(ViewPairDataset):
+    """Pairs from a dataset written by :func:`write_dataset` (``mono3r synth``): every ordered
+    view pair of a scene whose overlap lies in ``overlap_range``."""
+
+    def __init__(
+        self,
+        root,
+        resolution=(224, 224),
+        overlap_range=(0.1, 1.0),
+        scale_range=(1.0, 1.3),
+        jitter: bool = True,
+        seed: int = 0,
+    ):
+        root = Path(root)
+        index_path = root / "index.json"
+        if not index_path.is_file():
+            raise FileNotFoundError(f"{index_path}: no dataset index (write one with `mono3r synth`)")
+        index = json.loads(index_path.read_text())
+        if index.get("format") != FORMAT:
+            raise ValueError(f"{index_path}: format {index.get('format')!r}, expected {FORMAT!r}")
+        pairs = []
+        for sc in index["scenes"]:
+            views = [load_view(root / sc["name"], k) for k in range(sc["views"])]
+            for i in range(len(views)):
+                for j in range(len(views)):
+                    if i != j and overlap_range[0] <= overlap(views[i], views[j]) <= overlap_range[1]:
+                        pairs.append(((sc["name"], i), (sc["name"], j)))
+        self.root = root
+        super().__init__(
+            pairs, lambda key: load_view(root / key[0], key[1]), resolution, scale_range, jitter, seed, name="synthetic"
+        )
+
+
+def dust3r_dataset(name: str, root, resolution=(224, 224), **kwargs) -> ViewPairDataset:
+    """A preprocessed DUSt3R training set (``co3d``, ``scannetpp``, ``arkitscenes``, ``blendedmvs``,
+    ``megadepth``, ``waymo``, ``staticthings3d``) as training pairs."""
+    from .dust3r_layouts import LAYOUTS
+
+    if name not in LAYOUTS:
+        raise ValueError(f"unknown dataset {name!r}: expected one of {sorted(LAYOUTS)}")
+    layout_kw = {k: kwargs.pop(k) for k in list(kwargs) if k in ("split", "mask_bg", "final")}
+    layout = LAYOUTS[name](root, **layout_kw)
+    return ViewPairDataset(layout.pairs, layout.load, resolution, name=name, **kwargs)
