@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 
 def _cmd_info(args) -> int:
@@ -100,8 +101,9 @@ def _cmd_eval(args) -> int:
         iters=args.iters,
         max_sequences=args.max_sequences,
         progress=not args.quiet,
+        pose=args.pose,
     )
-    print((__import__("pathlib").Path(args.out) / "summary.md").read_text())
+    print((Path(args.out) / "summary.md").read_text())
     print(f"total {summary['total_time_s']:.1f} s; per-sequence results in {args.out}")
     return 0
 
@@ -151,6 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--size", type=int, default=224)
     ev.add_argument("--iters", type=int, default=10)
     ev.add_argument("--max-sequences", type=int)
+    ev.add_argument("--pose", choices=["align", "pnp"], default="align", help="cameras from alignment or PnP")
     ev.add_argument("--quiet", action="store_true")
     ev.set_defaults(func=_cmd_eval)
     return p

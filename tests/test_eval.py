@@ -180,7 +180,27 @@ def test_runner_on_pose_only_benchmark(tmp_path):
 
     write_tnt(_views(48, 64, intrinsics(48, 64, 70)), tmp_path / "tnt", "Family")
     model = load_pairwise(parity_file("dust3r", "models", "tiny_linear.pth"))
-    summary = evaluate("tnt", tmp_path / "tnt", model, tmp_path / "out", n_frames=3, size=64, iters=2, progress=False)
+    summary = evaluate(
+        "tnt", tmp_path / "tnt", model, tmp_path / "out", n_frames=3, size=64, iters=2, progress=False, pose="pnp"
+    )
     row = summary["rows"]["dust3r"]
     assert 0 <= row["mAA@30"] <= 1 and np.isnan(row["acc_mean"]) and "Δ" not in summary["rows"]
     assert "nan" in (tmp_path / "out" / "summary.md").read_text()
+
+
+def test_pnp_recovers_ground_truth_poses():
+    from mono3r.eval.poses import pnp_poses
+
+    views = _views(48, 64, intrinsics(48, 64, 70), n=3)
+    pts, Ks, c2w = [], [], []
+    for v in views:
+        vv, uu = np.mgrid[0:48, 0:64]
+        d = v.depth.astype(np.float64)
+        cam = np.stack([(uu + 0.5 - v.K[0, 2]) / v.K[0, 0] * d, (vv + 0.5 - v.K[1, 2]) / v.K[1, 1] * d, d], -1)
+        world = cam @ v.cam2world[:3, :3].T + v.cam2world[:3, 3]
+        world[~v.valid] = np.nan
+        pts.append(world)
+        Ks.append(v.K)
+        c2w.append(v.cam2world)
+    est = pnp_poses(np.stack(pts), np.stack(Ks))
+    assert np.abs(est - np.stack(c2w)).max() < 1e-4

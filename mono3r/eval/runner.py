@@ -3,7 +3,8 @@
 Per sequence: ``n_frames`` frames sampled with a fixed seed (ids written to
 ``OUT/frames/<seq>.json``), preprocessed exactly as the model sees them (ground truth cropped
 alike), inference + global alignment for each method, then pose metrics (RRA/RTA@5/10/15,
-mAA@30) and point-cloud metrics (Acc/Comp mean/median after a Umeyama Sim(3)) per sequence in
+mAA@30; cameras from global alignment, or ``pose="pnp"`` from the pointmaps)
+and point-cloud metrics (Acc/Comp mean/median after a Umeyama Sim(3)) per sequence in
 ``OUT/<method>/<seq>.json``. Finished sequences are not recomputed. ``summary.md`` /
 ``summary.csv`` hold the table in the paper's layout with a Δ row (Mono3R − baseline). The
 baseline ``dust3r`` is the same pairwise weights with refinement off.
@@ -80,14 +81,24 @@ def prepare_frame(frame: dict, size: int):
     return x, {"depth": depth, "valid": valid & (depth > 0), "world": world, "cam2world": frame["cam2world"], "K": K}
 
 
-def run_method(model, images: torch.Tensor, gt: list[dict], iters: int, graph: str, progress: bool) -> dict:
+def run_method(
+    model, images: torch.Tensor, gt: list[dict], iters: int, graph: str, progress: bool, pose: str = "align"
+) -> dict:
     pairs = make_pairs(len(images), graph)
     t0 = time.perf_counter()
     pred = run_pairs(model, images, pairs, progress=progress)
     res = global_align(pred, n_views=len(images), iters=iters)
     elapsed = time.perf_counter() - t0
     gt_c2w = np.stack([g["cam2world"] for g in gt])
-    metrics = pose_metrics(res.cam2world.double().numpy(), gt_c2w)
+    if pose == "pnp":
+        from .poses import pnp_poses
+
+        c2w = pnp_poses(res.pts3d.numpy(), res.K.double().numpy(), res.conf.numpy())
+    elif pose == "align":
+        c2w = res.cam2world.double().numpy()
+    else:
+        raise ValueError(f"pose={pose!r}: expected 'align' or 'pnp'")
+    metrics = pose_metrics(c2w, gt_c2w)
     valid = np.stack([g["valid"] for g in gt])
     if valid.sum() >= 3:
         metrics.update(pointcloud_metrics(res.pts3d.numpy(), np.stack([g["world"] for g in gt]), valid))
@@ -110,6 +121,7 @@ def evaluate(
     max_sequences: int | None = None,
     progress: bool = True,
     loader_kwargs: dict | None = None,
+    pose: str = "align",
 ) -> dict:
     """Evaluate ``model`` (Mono3R or a pairwise net) on a benchmark; returns the summary."""
     if benchmark not in LOADERS:
@@ -146,7 +158,7 @@ def evaluate(
         images = torch.cat([p[0] for p in prepared])
         gt = [p[1] for p in prepared]
         for name, net in todo.items():
-            r = run_method(net, images, gt, iters, graph, progress=False)
+            r = run_method(net, images, gt, iters, graph, progress=False, pose=pose)
             r.update(sequence=seq.name, method=name, frame_ids=ids, units=seq.units)
             atomic_write(out / name / f"{safe}.json", lambda t, r=r: Path(t).write_text(json.dumps(r, indent=2)))
     summary = summarize(out, list(methods), benchmark)
