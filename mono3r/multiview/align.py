@@ -134,7 +134,6 @@ class _Problem:
         self.pts = torch.cat([pairs.pts1.reshape(e, n, 3), pairs.pts2.reshape(e, n, 3)], dim=1).float()
         conf = torch.cat([pairs.conf1.reshape(e, n), pairs.conf2.reshape(e, n)], dim=1).float()
         self.weight = torch.where(conf >= min_conf, conf.clamp_min(1).log(), torch.zeros_like(conf))
-        self.view_of = torch.cat([self.edges[:, :1].expand(e, n), self.edges[:, 1:].expand(e, n)], dim=1)
         self.conf_max = torch.ones(n_views, n)
         for e, (a, b) in enumerate(self.edges.tolist()):
             self.conf_max[a] = torch.maximum(self.conf_max[a], conf[e, :n])
