@@ -36,6 +36,17 @@ def machine_rates() -> dict:
     }
 
 
+def print_machine(threads: int) -> dict:
+    """Measure and print this machine's matmul rates (see :func:`machine_rates`)."""
+    rates = machine_rates()
+    print(
+        f"threads={threads}  matmul GFLOP/s: fp32 square {rates[('fp32', 'square')]:.0f}, ViT-shaped "
+        f"{rates[('fp32', 'vit')]:.0f}; bf16 square {rates[('bf16', 'square')]:.0f}, ViT-shaped "
+        f"{rates[('bf16', 'vit')]:.0f}"
+    )
+    return rates
+
+
 def rate_line(rates: dict, mode: str, achieved: float) -> str:
     kind = "fp32" if mode == "fp32" else "bf16"
     sq, vit = rates[(kind, "square")], rates[(kind, "vit")]

@@ -11,7 +11,7 @@ import argparse
 import contextlib
 
 import torch
-from common import count_flops, matmul_gflops, timeit
+from common import count_flops, print_machine, timeit
 from monocular import VITL_V1
 from pairwise import LARGE
 
@@ -25,8 +25,7 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    mm32, mm16 = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16)
-    print(f"threads={args.threads}  matmul fp32 {mm32:.0f} GFLOP/s  bf16 {mm16:.0f} GFLOP/s")
+    print_machine(args.threads)
     model = Mono3R(PairwiseNet(PairwiseConfig(**LARGE, img_size=(512, 512), head_type="dpt")), MoGeV1(**VITL_V1)).eval()
     # A non-trivial refiner, so the timing is that of real work.
     torch.nn.init.normal_(model.refiner.delta_head[-1].weight, std=1e-3)

@@ -12,7 +12,7 @@ import argparse
 import contextlib
 
 import torch
-from common import count_flops, machine_rates, rate_line, rel_err, timeit
+from common import count_flops, print_machine, rate_line, rel_err, timeit
 
 from mono3r.models.monocular import MoGeV1
 
@@ -37,12 +37,7 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    rates = machine_rates()
-    print(
-        f"threads={args.threads}  matmul GFLOP/s: fp32 square {rates[('fp32', 'square')]:.0f}, ViT-shaped "
-        f"{rates[('fp32', 'vit')]:.0f}; bf16 square {rates[('bf16', 'square')]:.0f}, ViT-shaped "
-        f"{rates[('bf16', 'vit')]:.0f}"
-    )
+    rates = print_machine(args.threads)
     model = MoGeV1(**VITL_V1).eval()
     x = torch.rand(1, 3, 224, 224)
     cases = [("224x224, 256 tokens", 256)]

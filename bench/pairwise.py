@@ -10,7 +10,7 @@ import argparse
 import contextlib
 
 import torch
-from common import count_flops, machine_rates, rate_line, rel_err, timeit
+from common import count_flops, print_machine, rate_line, rel_err, timeit
 
 from mono3r.models import PairwiseConfig, PairwiseNet
 
@@ -28,12 +28,7 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    rates = machine_rates()
-    print(
-        f"threads={args.threads}  matmul GFLOP/s: fp32 square {rates[('fp32', 'square')]:.0f}, ViT-shaped "
-        f"{rates[('fp32', 'vit')]:.0f}; bf16 square {rates[('bf16', 'square')]:.0f}, ViT-shaped "
-        f"{rates[('bf16', 'vit')]:.0f}"
-    )
+    rates = print_machine(args.threads)
     for name, kw, (h, w) in CASES:
         net = PairwiseNet(PairwiseConfig(**kw)).eval()
         x1, x2 = torch.rand(1, 3, h, w) * 2 - 1, torch.rand(1, 3, h, w) * 2 - 1

@@ -97,13 +97,10 @@ class Mono3R(nn.Module):
 
     @staticmethod
     def _mono_feature_dim(m) -> int:
+        """Channels of the monocular feature tap (v1: last upsampling stage; v2: neck level 3)."""
         if m.version == 1:
             return m.head.upsample_blocks[-1][0][1].out_channels
-        return (
-            m.neck.res_blocks[m.feature_level][0].layers[-1].out_channels
-            if len(m.neck.res_blocks[m.feature_level])
-            else m.neck.resamplers[m.feature_level - 1][1].out_channels
-        )
+        return m.neck.resamplers[m.feature_level - 1][1].out_channels
 
     # -------------------------------------------------------------- construction & files
     @classmethod
