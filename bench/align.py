@@ -89,7 +89,7 @@ def errors(res, d) -> dict:
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--iters", type=int, nargs="+", default=[0, 2, 5, 10, 20])
+    ap.add_argument("--iters", type=int, nargs="+", default=[0, 5, 14])
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

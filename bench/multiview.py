@@ -74,9 +74,9 @@ def main():
     pred.conf1.uniform_(1.5, 6)  # random weights give meaningless confidences; make alignment do real work
     pred.conf2.uniform_(1.5, 6)
     t = time.perf_counter()
-    global_align(pred, n_views=args.views, iters=10)
+    global_align(pred, n_views=args.views)
     ga = time.perf_counter() - t
-    print(f"global alignment (10 iterations): {ga:.1f} s")
+    print(f"global alignment (default 14 iterations): {ga:.1f} s")
     print(f"end to end (cached inference + alignment): {cached + ga:.1f} s; peak RSS {peak_rss_gb():.2f} GB")
 
 

@@ -116,7 +116,7 @@ def evaluate(
     n_frames: int = 10,
     seed: int = 0,
     size: int = 224,
-    iters: int = 10,
+    iters: int = 14,
     graph: str = "complete",
     max_sequences: int | None = None,
     progress: bool = True,

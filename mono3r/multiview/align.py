@@ -15,7 +15,8 @@ free scales would), so renormalising the gauge never undoes progress.
 
 Solver. Instead of hundreds of Adam steps over all unknowns, each block has a closed form:
 1. every ``T_e``: a weighted Umeyama fit of the world points to the pair's points (batched
-   over pairs, on a 2x2-subsampled pixel grid);
+   over pairs; on a 2x2-subsampled pixel grid except in the last ``full_res_iters`` iterations,
+   which use every pixel);
 2. every image's target ``Y_v``: the weighted mean of ``T_e^-1(P_e,v)``, the exact minimiser
    over a free ``X_v``;
 3. every camera: a weighted rigid Procrustes fit of ``d * ray`` to ``Y_v`` gives ``(R_v, t_v)``;
@@ -169,13 +170,14 @@ class _Problem:
 def global_align(
     pairs: PairPredictions,
     n_views: int | None = None,
-    iters: int = 10,
+    iters: int = 14,
     min_conf: float = 1.0,
     known_focals: torch.Tensor | None = None,
     known_cam2world: torch.Tensor | None = None,
     principal_points: torch.Tensor | None = None,
     robust: bool = True,
     camera_rounds: int = 30,
+    full_res_iters: int = 10,
     progress: bool = False,
 ) -> AlignResult:
     """Align ``pairs`` into one world. ``known_focals (V,)`` px and ``known_cam2world (V, 4, 4)``
@@ -274,7 +276,10 @@ def global_align(
         # 1. pair Sim(3)s, world -> pair frame (closed form, batched, subsampled). The 1/s_e^2
         # weights (from the previous fit, held fixed) turn pair-frame residuals into world units.
         wgt = prob.weight * irls
-        sim = umeyama(prob.gather_world(X, sub), prob.pts[:, sub], (wgt * edge_w)[:, sub])
+        if it >= iters - full_res_iters:  # the last fits use every pixel: the exact block optimum
+            sim = umeyama(prob.gather_world(X), prob.pts, wgt * edge_w)
+        else:
+            sim = umeyama(prob.gather_world(X, sub), prob.pts[:, sub], (wgt * edge_w)[:, sub])
         edge_w = sim.s[:, None].square().reciprocal()
         target = prob.gather_world(X)
         Q = sim.inverse_apply(prob.pts)  # pair predictions in world units

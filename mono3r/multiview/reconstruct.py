@@ -55,7 +55,7 @@ def reconstruct(
     model: PairwiseNet | Mono3R | None = None,
     graph: str = "complete",
     size: int = 512,
-    iters: int = 10,
+    iters: int = 14,
     min_conf: float = 3.0,
     device: str = "cpu",
     dtype: str | None = None,
