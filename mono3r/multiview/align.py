@@ -140,31 +140,31 @@ class _Problem:
             self.conf_max[a] = torch.maximum(self.conf_max[a], conf[e, :n])
             self.conf_max[b] = torch.maximum(self.conf_max[b], conf[e, n:])
 
-    def gather_world(self, X: torch.Tensor, index: torch.Tensor | None = None) -> torch.Tensor:
-        """``X (V, N, 3)`` -> per-edge world points ``(E, 2N, 3)`` (or at ``index`` of ``2N``)."""
+    def gather_world(self, X: torch.Tensor, index: torch.Tensor | None = None, edges: slice = slice(None)):
+        """``X (V, N, 3)`` -> world points of the chosen edges ``(e, 2N, 3)`` (or at ``index`` of ``2N``)."""
+        ed = self.edges[edges]
         if index is None:
-            return torch.cat([X[self.edges[:, 0]], X[self.edges[:, 1]]], dim=1)
+            return torch.cat([X[ed[:, 0]], X[ed[:, 1]]], dim=1)
         n = self.h * self.w
         first = index[index < n]
         second = index[index >= n] - n
-        return torch.cat([X[self.edges[:, 0]][:, first], X[self.edges[:, 1]][:, second]], dim=1)
+        return torch.cat([X[ed[:, 0]][:, first], X[ed[:, 1]][:, second]], dim=1)
 
     def subsample_index(self, step: int = 2) -> torch.Tensor:
         """Indices into ``2N`` of a ``step x step`` sub-grid of both views' pixels."""
         grid = torch.arange(self.h * self.w).reshape(self.h, self.w)[::step, ::step].flatten()
         return torch.cat([grid, grid + self.h * self.w])
 
-    def scatter_mean(self, values: torch.Tensor, weights: torch.Tensor):
-        """Per-view weighted mean of per-edge values ``(E, 2N, 3)`` -> ``(V, N, 3)``, weights ``(V, N)``."""
+    def accumulate(
+        self, acc: torch.Tensor, wacc: torch.Tensor, values: torch.Tensor, weights: torch.Tensor, edges: slice
+    ) -> None:
+        """Add the weighted per-edge values ``(e, 2N, 3)`` into per-view sums ``(V, N, 3)`` / ``(V, N)``."""
         n = self.h * self.w
-        acc = values.new_zeros(self.n_views, n, 3)
-        wacc = weights.new_zeros(self.n_views, n)
+        ed = self.edges[edges]
         for k in range(2):
             sl = slice(k * n, (k + 1) * n)
-            idx = self.edges[:, k]
-            acc.index_add_(0, idx, weights[:, sl, None] * values[:, sl])
-            wacc.index_add_(0, idx, weights[:, sl])
-        return acc / wacc.clamp_min(1e-12)[..., None], wacc
+            acc.index_add_(0, ed[:, k], weights[:, sl, None] * values[:, sl])
+            wacc.index_add_(0, ed[:, k], weights[:, sl])
 
 
 def global_align(
@@ -178,6 +178,7 @@ def global_align(
     robust: bool = True,
     camera_rounds: int = 30,
     full_res_iters: int = 10,
+    edge_chunk: int = 16,
     progress: bool = False,
 ) -> AlignResult:
     """Align ``pairs`` into one world. ``known_focals (V,)`` px and ``known_cam2world (V, 4, 4)``
@@ -269,21 +270,29 @@ def global_align(
 
     history = []
     irls = torch.ones_like(prob.weight)
+    resid = torch.empty_like(prob.weight)
     sub = prob.subsample_index()
     X = world(depth, focal, R, t)
-    edge_w = torch.ones(prob.edges.shape[0], 1, dtype=dt, device=dev)
+    n_edges = prob.edges.shape[0]
+    edge_w = torch.ones(n_edges, 1, dtype=dt, device=dev)
+    # Pairs are processed in chunks so temporaries scale with the chunk, not with the graph.
+    chunks = [slice(k, min(k + edge_chunk, n_edges)) for k in range(0, n_edges, edge_chunk)]
     for it in range(iters + 1):
-        # 1. pair Sim(3)s, world -> pair frame (closed form, batched, subsampled). The 1/s_e^2
-        # weights (from the previous fit, held fixed) turn pair-frame residuals into world units.
-        wgt = prob.weight * irls
-        if it >= iters - full_res_iters:  # the last fits use every pixel: the exact block optimum
-            sim = umeyama(prob.gather_world(X), prob.pts, wgt * edge_w)
-        else:
-            sim = umeyama(prob.gather_world(X, sub), prob.pts[:, sub], (wgt * edge_w)[:, sub])
-        edge_w = sim.s[:, None].square().reciprocal()
-        target = prob.gather_world(X)
-        Q = sim.inverse_apply(prob.pts)  # pair predictions in world units
-        resid = (Q - target).norm(dim=-1)
+        # 1. pair Sim(3)s, world -> pair frame (closed form, batched). The 1/s_e^2 weights (from
+        # the previous fit, held fixed) turn pair-frame residuals into world units. The last fits
+        # use every pixel (the exact block optimum), earlier ones a 2x2 sub-grid.
+        full = it >= iters - full_res_iters
+        sims = []
+        for sl in chunks:
+            wgt = prob.weight[sl] * irls[sl] * edge_w[sl]
+            if full:
+                sim = umeyama(prob.gather_world(X, edges=sl), prob.pts[sl], wgt)
+            else:
+                sim = umeyama(prob.gather_world(X, sub, edges=sl), prob.pts[sl][:, sub], wgt[:, sub])
+            sims.append(sim)
+            resid[sl] = (sim.inverse_apply(prob.pts[sl]) - prob.gather_world(X, edges=sl)).norm(dim=-1)
+        scales = torch.cat([sim.s for sim in sims])
+        edge_w = scales[:, None].square().reciprocal()
         loss = float((prob.weight * resid).sum() / prob.weight.sum().clamp_min(1e-12))
         history.append({"iter": it, "loss": loss, "time": time.perf_counter() - t_start})
         if it == iters:
@@ -292,9 +301,12 @@ def global_align(
             eps = 1e-2 * loss + 1e-12
             irls = 1.0 / resid.clamp_min(eps)
             irls = irls * (prob.weight.sum() / (prob.weight * irls).sum().clamp_min(1e-12))
-            wgt = prob.weight * irls
-        # 2. per-view targets
-        Y, W = prob.scatter_mean(Q, wgt)
+        # 2. per-view targets: weighted means of the pair predictions in world units
+        acc = X.new_zeros(n_views, n, 3)
+        W = X.new_zeros(n_views, n)
+        for sl, sim in zip(chunks, sims):
+            prob.accumulate(acc, W, sim.inverse_apply(prob.pts[sl]), prob.weight[sl] * irls[sl], sl)
+        Y = acc / W.clamp_min(1e-12)[..., None]
         # 3. cameras: pose by Procrustes, then depth & focal in the camera frame (a few rounds:
         # these blocks are coupled and cost V*N, not E*N)
         for _ in range(camera_rounds):
@@ -311,7 +323,7 @@ def global_align(
                 focal = torch.where(den > 0, num / den.clamp_min(1e-12), focal).clamp(*focal_range)
         # 4. scale gauge (the objective does not depend on it)
         if known_cam2world is None:
-            c = torch.exp(sim.s.log().mean())
+            c = torch.exp(scales.log().mean())
             depth, t = depth * c, t * c
         X = world(depth, focal, R, t)
         if progress:
@@ -329,6 +341,6 @@ def global_align(
         depth=depth.reshape(n_views, h, w),
         pts3d=X.reshape(n_views, h, w, 3),
         conf=prob.conf_max.reshape(n_views, h, w),
-        edge_scale=sim.s,
+        edge_scale=scales,
         history=history,
     )
