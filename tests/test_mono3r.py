@@ -210,3 +210,29 @@ def test_mono3r_loss_on_model_output(model):
     loss = mono3r_loss(out, gt1, gt2, v, v)
     assert loss.refine.abs() < 1e-5  # identity refiner: iterates equal P^0 which equals gt up to scale
     assert torch.isfinite(loss.total)
+
+
+def test_half_precision_trunks_keep_float32_outputs():
+    """bf16 transformer weights (heads fp32): outputs stay float32 and close to the fp32 run."""
+    x1, x2 = _images(6)
+    net = load_pairwise(parity_file("dust3r", "models", "tiny_dpt.pth"))
+    with torch.no_grad():
+        ref = net(x1, x2)
+        net.half_precision_(torch.bfloat16)
+        out = net(x1, x2)
+    assert net.enc_blocks[0].attn.qkv.weight.dtype == torch.bfloat16
+    assert net.downstream_head1.dpt.head[4].weight.dtype == torch.float32
+    assert out.pts1.dtype == torch.float32 and out.feat1.dtype == torch.float32
+    assert (out.pts1 - ref.pts1).abs().max() / ref.pts1.abs().max() < 5e-2
+    assert (out.conf2 - ref.conf2).abs().max() / ref.conf2.abs().max() < 1e-2
+    m = Mono3R.from_checkpoints(
+        pairwise=parity_file("dust3r", "models", "tiny_dpt.pth"), monocular=parity_file("moge", "tiny_v1", "model.pt")
+    ).eval()
+    with torch.no_grad():
+        a = m(x1, x2)
+        m.half_precision_(torch.bfloat16)
+        b = m(x1, x2)
+    assert torch.isfinite(b.pts1).all() and b.mono1.dtype == torch.float32
+    both = a.mask1 & b.mask1  # mask flips at the threshold zero a pixel in one run only
+    assert (a.mask1 != b.mask1).float().mean() < 0.02
+    assert (b.mono1 - a.mono1)[both].abs().max() / a.mono1[both].abs().max() < 5e-2
