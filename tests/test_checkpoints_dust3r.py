@@ -190,3 +190,21 @@ def test_hf_config_with_infinity_tokens_and_missing_croco_defaults():
     net = load_pairwise(parity_file("dust3r", "models", "tiny_dpt_hf"))
     assert net.cfg.depth_mode == ("exp", -math.inf, math.inf)
     assert net.cfg.patch_size == 16 and net.cfg.dpt_last_dim == 16
+
+
+def test_info_describes_every_format(tmp_path, capsys):
+    from mono3r.cli import main
+    from mono3r.models import Mono3R
+
+    m = Mono3R.from_checkpoints(
+        pairwise=parity_file("dust3r", "models", "tiny_dpt.pth"), monocular=parity_file("moge", "tiny_v1", "model.pt")
+    )
+    ours = m.save(tmp_path / "m.safetensors")
+    for path, expect in [
+        (parity_file("dust3r", "models", "tiny_linear.pth"), "765,040"),
+        (parity_file("dust3r", "models", "tiny_dpt_hf"), "1,575,480"),
+        (parity_file("moge", "tiny_v1", "model.pt"), "1,799,652"),
+        (ours, "refiner"),
+    ]:
+        assert main(["info", str(path)]) == 0
+        assert expect in capsys.readouterr().out

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from .dust3r import build_pairwise, config_from_kwargs, detect_format, read_hf_folder, read_official_pth
-from .errors import safe_torch_load
+from .errors import CheckpointError, safe_torch_load
 from .moge import build_monocular, read_moge_pt
 from .state_dict import read_ours
 
@@ -66,4 +66,24 @@ def inspect_checkpoint(path) -> CheckpointInfo:
         return _describe_pairwise(fmt_name, build_pairwise(path, config_from_kwargs(path, config), state))
     if kind == "monocular":
         return _describe_monocular(fmt_name, build_monocular(path, config["version"], config["model_config"], state))
-    return CheckpointInfo(fmt_name, kind, kind, sum(t.numel() for t in state.values()), {})
+    if kind == "mono3r":
+        from .mono3r import load_mono3r
+
+        model = load_mono3r(path)
+        pw = _describe_pairwise(fmt_name, model.pairwise)
+        mono = _describe_monocular(fmt_name, model.monocular)
+        r = model.refiner.cfg
+        details = {
+            "pairwise": pw.architecture,
+            "monocular": mono.architecture,
+            "refiner": f"ConvGRU hidden {r.mono_dim}, cond {r.cond_dim}, stride {r.stride}, {r.iters} iterations "
+            f"({sum(p.numel() for p in model.refiner.parameters()):,} parameters)",
+        }
+        return CheckpointInfo(
+            fmt_name,
+            "Mono3R (pairwise + monocular + refiner)",
+            "Mono3R",
+            sum(p.numel() for p in model.parameters()),
+            details,
+        )
+    raise CheckpointError(path, f"unknown model kind {kind!r} in mono3r metadata")
