@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -108,6 +109,42 @@ def _cmd_eval(args) -> int:
     return 0
 
 
+def _cmd_train(args) -> int:
+    from .data import PairDataset, dust3r_dataset
+    from .models import Mono3R
+    from .train import TrainConfig, train
+
+    if args.init:
+        model = Mono3R.load(args.init)
+    else:
+        if not (args.checkpoint and args.mono):
+            raise ValueError("train needs --init MONO3R or both --checkpoint (DUSt3R, DPT head) and --mono (MoGe)")
+        model = Mono3R.from_checkpoints(pairwise=args.checkpoint, monocular=args.mono)
+    res = (args.size, args.size)
+    if args.dataset == "synthetic":
+        data = PairDataset(args.data, resolution=res, seed=args.seed)
+    else:
+        data = dust3r_dataset(args.dataset, args.data, resolution=res, seed=args.seed)
+    cfg = TrainConfig(
+        out=args.out,
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        save_every=args.save_every,
+        device=args.device,
+        num_workers=args.workers,
+    )
+    result = train(model, data, cfg, resume=not args.no_resume, progress=not args.quiet)
+    h = result["history"]
+    if h and int(os.environ.get("RANK", "0")) == 0:
+        print(
+            f"{result['steps']} steps; loss {h[0]['loss']:.4f} -> {h[-1]['loss']:.4f}; checkpoint "
+            f"{Path(args.out) / 'last.safetensors'}"
+        )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mono3r", description="Mono3R: monocular cues for geometric 3D reconstruction")
     sub = p.add_subparsers(dest="command", required=True)
@@ -156,6 +193,29 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--pose", choices=["align", "pnp"], default="align", help="cameras from alignment or PnP")
     ev.add_argument("--quiet", action="store_true")
     ev.set_defaults(func=_cmd_eval)
+
+    tr = sub.add_parser("train", help="train Mono3R (MoGe frozen; last 2 decoder blocks, heads, refiner)")
+    tr.add_argument("--data", required=True, help="dataset root")
+    tr.add_argument(
+        "--dataset",
+        default="synthetic",
+        choices=["synthetic", "co3d", "scannetpp", "arkitscenes", "blendedmvs", "megadepth", "waymo", "staticthings3d"],
+    )
+    tr.add_argument("--checkpoint", help="DUSt3R checkpoint with a DPT head")
+    tr.add_argument("--mono", help="MoGe model.pt")
+    tr.add_argument("--init", help="start from a Mono3R checkpoint instead")
+    tr.add_argument("--out", required=True)
+    tr.add_argument("--steps", type=int, default=1000)
+    tr.add_argument("--batch-size", type=int, default=4)
+    tr.add_argument("--lr", type=float, default=1e-4)
+    tr.add_argument("--size", type=int, default=224)
+    tr.add_argument("--save-every", type=int, default=500)
+    tr.add_argument("--workers", type=int, default=0)
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--device", default="cpu")
+    tr.add_argument("--no-resume", action="store_true")
+    tr.add_argument("--quiet", action="store_true")
+    tr.set_defaults(func=_cmd_train)
     return p
 
 

@@ -149,6 +149,9 @@ class Mono3R(nn.Module):
         ]
         for mod in trainable:
             mod.requires_grad_(True)
+        for head in (p.downstream_head1, p.downstream_head2):
+            # The coarsest fusion block has no skip input: this unit never runs (kept for the keys).
+            head.dpt.scratch.refinenet4.resConfUnit1.requires_grad_(False)
         return [q for q in self.parameters() if q.requires_grad]
 
     # -------------------------------------------------------------- per image
