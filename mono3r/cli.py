@@ -145,6 +145,23 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _cmd_view(args) -> int:
+    import webbrowser
+
+    from .io.export import write_viewer
+    from .io.scene import Scene
+
+    target = Path(args.path)
+    html = target / "viewer.html" if target.is_dir() else target.with_suffix(".html")
+    scene_file = target / "scene.npz" if target.is_dir() else target
+    if not html.is_file() or args.rebuild:
+        write_viewer(Scene.load(scene_file), html)
+    print(f"viewer: {html}")
+    if not args.no_browser:
+        webbrowser.open(html.resolve().as_uri())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mono3r", description="Mono3R: monocular cues for geometric 3D reconstruction")
     sub = p.add_subparsers(dest="command", required=True)
@@ -216,6 +233,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--no-resume", action="store_true")
     tr.add_argument("--quiet", action="store_true")
     tr.set_defaults(func=_cmd_train)
+
+    vw = sub.add_parser("view", help="open a reconstruction (output folder or scene.npz) in the browser viewer")
+    vw.add_argument("path")
+    vw.add_argument("--rebuild", action="store_true", help="regenerate viewer.html from scene.npz")
+    vw.add_argument("--no-browser", action="store_true", help="only write the HTML file")
+    vw.set_defaults(func=_cmd_view)
     return p
 
 

@@ -86,6 +86,9 @@ def test_outputs_open_in_their_readers(reconstruction):
     assert np.abs(depth - scene.depth[0]).max() <= meta["scale"]["im0_depth.png"]
     for name in ("im0_depth_preview.png", "im0_conf.png", "im0_conf_preview.png"):
         assert PIL.Image.open(out / "depth" / name).size == (64, 48)
+    html = (out / "viewer.html").read_text()
+    assert "three" in html.lower() and len(html) > 100_000
+    assert main(["view", str(out), "--rebuild", "--no-browser"]) == 0
     assert not list(out.rglob(".*tmp"))
     import os
     import stat

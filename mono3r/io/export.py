@@ -65,16 +65,14 @@ def frustum_mesh(c2w: np.ndarray, K: np.ndarray, w: int, h: int, size: float):
     return verts, faces
 
 
-def write_glb(scene: Scene, path, max_points: int = 500_000) -> Path:
-    """GLB with the coloured point cloud and one frustum mesh per camera (trimesh)."""
+def _trimesh_scene(scene: Scene, max_points: int):
+    """The coloured point cloud and one frustum mesh per camera, as a trimesh scene."""
     import trimesh
 
     xyz, rgb, _ = _points(scene, max_points)
     tscene = trimesh.Scene()
-    tscene.add_geometry(
-        trimesh.PointCloud(xyz, colors=np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], 1)),
-        geom_name="points",
-    )
+    colors = np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], 1)
+    tscene.add_geometry(trimesh.PointCloud(xyz, colors=colors), geom_name="points")
     extent = np.linalg.norm(xyz.max(0) - xyz.min(0)) if len(xyz) else 1.0
     size = 0.05 * max(extent, 1e-6)
     h, w = scene.hw
@@ -83,8 +81,21 @@ def write_glb(scene: Scene, path, max_points: int = 500_000) -> Path:
         mesh = trimesh.Trimesh(verts, faces, process=False)
         mesh.visual.vertex_colors = np.tile(np.array([[255, 64, 32, 255]], np.uint8), (len(verts), 1))
         tscene.add_geometry(mesh, geom_name=f"camera_{k:03d}")
-    data = tscene.export(file_type="glb")
+    return tscene
+
+
+def write_glb(scene: Scene, path, max_points: int = 500_000) -> Path:
+    """GLB with the coloured point cloud and one frustum mesh per camera (trimesh)."""
+    data = _trimesh_scene(scene, max_points).export(file_type="glb")
     return atomic_write(path, lambda tmp: Path(tmp).write_bytes(data))
+
+
+def write_viewer(scene: Scene, path, max_points: int = 200_000) -> Path:
+    """A self-contained HTML viewer (three.js inlined by trimesh): points and camera frustums."""
+    from trimesh.viewer.notebook import scene_to_html
+
+    html = scene_to_html(_trimesh_scene(scene, max_points))
+    return atomic_write(path, lambda tmp: Path(tmp).write_text(html))
 
 
 def _w2c_quat(c2w: np.ndarray):
@@ -257,6 +268,7 @@ def export_all(scene: Scene, out_dir) -> dict[str, Path]:
     return {
         "points": write_ply(scene, out / "points.ply"),
         "glb": write_glb(scene, out / "scene.glb"),
+        "viewer": write_viewer(scene, out / "viewer.html"),
         "cameras": write_cameras_json(scene, out / "cameras.json"),
         "colmap": write_colmap(scene, out / "colmap"),
         "depth": write_depth_maps(scene, out / "depth"),
