@@ -37,6 +37,7 @@ import time
 from dataclasses import dataclass, field
 
 import torch
+from tqdm.auto import tqdm
 
 from ..geometry.sim3 import umeyama
 
@@ -277,6 +278,7 @@ def global_align(
     edge_w = torch.ones(n_edges, 1, dtype=dt, device=dev)
     # Pairs are processed in chunks so temporaries scale with the chunk, not with the graph.
     chunks = [slice(k, min(k + edge_chunk, n_edges)) for k in range(0, n_edges, edge_chunk)]
+    bar = tqdm(total=iters, desc="global alignment", disable=not progress, unit="it")
     for it in range(iters + 1):
         # 1. pair Sim(3)s, world -> pair frame (closed form, batched). The 1/s_e^2 weights (from
         # the previous fit, held fixed) turn pair-frame residuals into world units. The last fits
@@ -326,8 +328,9 @@ def global_align(
             c = torch.exp(scales.log().mean())
             depth, t = depth * c, t * c
         X = world(depth, focal, R, t)
-        if progress:
-            print(f"global_align iter {it + 1}/{iters} loss {loss:.6f}")
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss:.5f}")
+    bar.close()
 
     K = torch.zeros(n_views, 3, 3, dtype=dt)
     K[:, 0, 0] = K[:, 1, 1] = focal

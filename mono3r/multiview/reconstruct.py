@@ -100,7 +100,7 @@ def reconstruct(
         model, images, pairs, batch_size=batch_size, device=device, dtype=dtype, progress=progress, timings=timings
     )
     t0 = time.perf_counter()
-    res = global_align(pred, n_views=len(views), iters=iters, progress=False)
+    res = global_align(pred, n_views=len(views), iters=iters, progress=progress)
     timings["global alignment"] = time.perf_counter() - t0
     rgb = np.stack([v.rgb for v in views])
     conf = res.conf.numpy()
