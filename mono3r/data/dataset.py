@@ -23,6 +23,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..checkpoints.state_dict import atomic_write
+from ..geometry.pointmaps import depth_to_world
 from .synthetic import SyntheticView, render_scene
 
 FORMAT = "mono3r-synthetic-v1"
@@ -91,13 +92,10 @@ def load_view(scene_dir: Path, k: int) -> dict:
 def overlap(a: dict, b: dict, stride: int = 8) -> float:
     """Fraction of ``a``'s valid pixels (sub-sampled) visible in ``b`` with consistent depth."""
     h, w = a["depth"].shape
-    vv, uu = np.mgrid[0:h:stride, 0:w:stride]
-    d = a["depth"][vv, uu]
-    ok = a["valid"][vv, uu]
+    ok = a["valid"][::stride, ::stride]
     if not ok.any():
         return 0.0
-    cam = np.stack([(uu + 0.5 - a["K"][0, 2]) / a["K"][0, 0] * d, (vv + 0.5 - a["K"][1, 2]) / a["K"][1, 1] * d, d], -1)
-    world = cam[ok] @ a["cam2world"][:3, :3].T + a["cam2world"][:3, 3]
+    world = depth_to_world(a["depth"], a["K"], a["cam2world"])[::stride, ::stride][ok]
     w2c = np.linalg.inv(b["cam2world"])
     pb = world @ w2c[:3, :3].T + w2c[:3, 3]
     z = pb[:, 2]
@@ -186,12 +184,7 @@ class ViewPairDataset(torch.utils.data.Dataset):
         v = crop_rescale(self._load(key), self.resolution, rng.uniform(*self.scale_range), rng)
         img = color_jitter(v["image"], rng) if self.jitter else v["image"]
         h, w = v["depth"].shape
-        vv, uu = np.mgrid[0:h, 0:w]
-        d = v["depth"].astype(np.float64)
-        cam = np.stack(
-            [(uu + 0.5 - v["K"][0, 2]) / v["K"][0, 0] * d, (vv + 0.5 - v["K"][1, 2]) / v["K"][1, 1] * d, d], -1
-        )
-        pts = cam @ v["cam2world"][:3, :3].T + v["cam2world"][:3, 3]
+        pts = depth_to_world(v["depth"], v["K"], v["cam2world"])
         return {
             "img": torch.from_numpy(img.copy()).permute(2, 0, 1).float() / 127.5 - 1,
             "depthmap": torch.from_numpy(v["depth"].copy()),

@@ -24,6 +24,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..checkpoints.state_dict import atomic_write
+from ..geometry.pointmaps import depth_to_world
 from ..io.images import preprocess_geometry, to_tensor
 from ..models import Mono3R
 from ..multiview import global_align, make_pairs, run_pairs
@@ -74,10 +75,7 @@ def prepare_frame(frame: dict, size: int):
     K[1] *= sy
     K[0, 2] -= l
     K[1, 2] -= t
-    h, w = depth.shape
-    vv, uu = np.mgrid[0:h, 0:w]
-    cam = np.stack([(uu + 0.5 - K[0, 2]) / K[0, 0] * depth, (vv + 0.5 - K[1, 2]) / K[1, 1] * depth, depth], -1)
-    world = cam @ frame["cam2world"][:3, :3].T + frame["cam2world"][:3, 3]
+    world = depth_to_world(depth, K, frame["cam2world"])
     return x, {"depth": depth, "valid": valid & (depth > 0), "world": world, "cam2world": frame["cam2world"], "K": K}
 
 

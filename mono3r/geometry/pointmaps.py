@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
@@ -31,6 +32,13 @@ def transform_points(T: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
     flat = pts.reshape(*T.shape[:-2], -1, 3)
     out = flat @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
     return out.reshape(shape)
+
+
+def depth_to_world(depth, K, cam2world) -> np.ndarray:
+    """NumPy convenience over :func:`depth_to_points` + :func:`transform_points`: world points
+    ``(..., H, W, 3)`` float64 of z-depth ``(..., H, W)``, pixel ``K`` and ``cam2world``."""
+    f64 = lambda a: torch.from_numpy(np.array(a, dtype=np.float64))  # noqa: E731  (copies: inputs may be read-only)
+    return transform_points(f64(cam2world), depth_to_points(f64(depth), f64(K))).numpy()
 
 
 def project_points(pts_cam: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
