@@ -244,7 +244,7 @@ def write_dtu(views, root, scan: int, unit_scale: float = 1000.0) -> Path:
 
 # --------------------------------------------------------------------------------- COLMAP-based
 def _write_colmap_text(folder: Path, views, names: list[str]) -> None:
-    from ..io.export import _w2c_quat
+    from ..io.colmap import w2c_quaternion
 
     folder.mkdir(parents=True, exist_ok=True)
     h, w = views[0].depth.shape
@@ -254,7 +254,7 @@ def _write_colmap_text(folder: Path, views, names: list[str]) -> None:
     ]
     imgs = []
     for k, (v, n) in enumerate(zip(views, names)):
-        q, t = _w2c_quat(v.cam2world)
+        q, t = w2c_quaternion(v.cam2world)
         imgs += [f"{k + 1} " + " ".join(f"{x:.15g}" for x in (*q, *t)) + f" {k + 1} {n}", ""]
     atomic_write(folder / "cameras.txt", lambda t: Path(t).write_text("\n".join(cams) + "\n"))
     atomic_write(folder / "images.txt", lambda t: Path(t).write_text("\n".join(imgs) + "\n"))

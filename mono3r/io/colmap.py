@@ -7,19 +7,26 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import roma
+import torch
 
 _PINHOLE_LIKE = {"SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"}
 
 
-def quat_to_rotmat(q) -> np.ndarray:
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+def quat_to_rotmat(q_wxyz) -> np.ndarray:
+    """Rotation matrix of a COLMAP ``(qw, qx, qy, qz)`` quaternion (normalised first)."""
+    w, x, y, z = np.asarray(q_wxyz, dtype=np.float64)
+    q = torch.tensor([x, y, z, w], dtype=torch.float64)
+    return roma.unitquat_to_rotmat(q / q.norm()).numpy()
+
+
+def w2c_quaternion(cam2world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """COLMAP's world-to-camera ``(qw, qx, qy, qz)`` (``qw >= 0``) and translation."""
+    R = np.asarray(cam2world, dtype=np.float64)[:3, :3].T
+    t = -R @ np.asarray(cam2world, dtype=np.float64)[:3, 3]
+    x, y, z, w = roma.rotmat_to_unitquat(torch.from_numpy(R.copy())).numpy()
+    q = np.array([w, x, y, z])
+    return (q if q[0] >= 0 else -q), t
 
 
 def read_cameras_txt(path) -> dict[int, dict]:

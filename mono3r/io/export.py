@@ -11,6 +11,7 @@ import numpy as np
 import PIL.Image
 
 from ..checkpoints.state_dict import atomic_write
+from .colmap import w2c_quaternion
 from .scene import Scene
 
 
@@ -98,29 +99,6 @@ def write_viewer(scene: Scene, path, max_points: int = 200_000) -> Path:
     return atomic_write(path, lambda tmp: Path(tmp).write_text(html))
 
 
-def _w2c_quat(c2w: np.ndarray):
-    """COLMAP's world-to-camera ``(qw, qx, qy, qz)`` and ``t``."""
-    R = c2w[:3, :3].T
-    t = -R @ c2w[:3, 3]
-    # Shepperd's method, numerically safe for all rotations.
-    m = R
-    tr = np.trace(m)
-    if tr > 0:
-        s = np.sqrt(tr + 1.0) * 2
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    return (q if q[0] >= 0 else -q), t
-
-
 def write_colmap(scene: Scene, folder, max_points: int = 200_000, binary: bool = True, text: bool = True) -> Path:
     """A COLMAP sparse model: one PINHOLE camera per view, poses, and 3D points with a
     one-observation track each (the pixel they came from). Pixel centres at +0.5, as COLMAP."""
@@ -136,7 +114,7 @@ def write_colmap(scene: Scene, folder, max_points: int = 200_000, binary: bool =
     ]
     images = []
     for k in range(scene.num_views):
-        q, t = _w2c_quat(scene.cam2world[k])
+        q, t = w2c_quaternion(scene.cam2world[k])
         sel = np.nonzero(v == k)[0]
         pts2d = np.stack([c[sel] + 0.5, r[sel] + 0.5], 1)
         images.append((k + 1, q, t, k + 1, scene.names[k], pts2d, sel + 1))
