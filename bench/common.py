@@ -2,11 +2,38 @@
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import statistics
 import time
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
+
+from mono3r.models.cpu_inference import optimize_for_cpu_inference_
+
+MODES = ("fp32", "fp32-cpu", "bf16-autocast", "bf16-weights", "bf16-cpu")
+MODE_HELP = (
+    "fp32: plain eager; fp32-cpu: + optimize_for_cpu_inference_ (packed GEMM weights, channels-last "
+    "convs; what mono3r reconstruct/eval use on CPU); bf16-autocast: torch.autocast; bf16-weights: "
+    "half_precision_ (transformer weights cast once); bf16-cpu: half_precision_ + optimize_for_cpu_inference_"
+)
+
+
+def model_variants(model: torch.nn.Module, modes=MODES):
+    """Yield ``(mode, model, context)`` per mode; each converted mode gets its own deep copy."""
+    for mode in modes:
+        m = model if mode in ("fp32", "bf16-autocast") else copy.deepcopy(model)
+        if mode.startswith("bf16-") and mode != "bf16-autocast":
+            m.half_precision_(torch.bfloat16)
+        if mode.endswith("-cpu"):
+            optimize_for_cpu_inference_(m)
+        ctx = (
+            (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if mode == "bf16-autocast" else contextlib.nullcontext
+        )
+        yield mode, m, ctx
+        if m is not model:
+            del m
 
 
 def matmul_gflops(
@@ -48,7 +75,7 @@ def print_machine(threads: int) -> dict:
 
 
 def rate_line(rates: dict, mode: str, achieved: float) -> str:
-    kind = "fp32" if mode == "fp32" else "bf16"
+    kind = "fp32" if mode.startswith("fp32") else "bf16"
     sq, vit = rates[(kind, "square")], rates[(kind, "vit")]
     return f"= {100 * achieved / sq:5.1f}% of {kind} square matmul, {100 * achieved / vit:5.1f}% of ViT-shaped"
 
@@ -72,4 +99,10 @@ def count_flops(fn) -> int:
 
 
 def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
+    """``max|a - b| / max|b|``: the strict, worst-element measure."""
     return ((a.float() - b.float()).abs().max() / b.float().abs().max()).item()
+
+
+def rel_l2(a: torch.Tensor, b: torch.Tensor) -> float:
+    """``||a - b|| / ||b||`` over all elements."""
+    return ((a.float() - b.float()).norm() / b.float().norm()).item()

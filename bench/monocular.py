@@ -1,7 +1,7 @@
 """Monocular branch latency on this CPU: full-size MoGe v1 ViT-L, random weights.
 
 One 224x224 image at 256 tokens (16x16 grid, no resize: Mono3R's setting) and at the default
-resolution level 9 (2551 tokens), fp32 and bf16 autocast; FLOPs, GFLOP/s vs the matmul rate
+resolution level 9 (2551 tokens), per mode (see ``--help``); FLOPs, GFLOP/s vs the matmul rate
 measured in the same run, and the bf16-vs-fp32 difference.
 Usage: ``python bench/monocular.py [--threads 2] [--reps 3] [--skip-default]``.
 """
@@ -9,10 +9,9 @@ Usage: ``python bench/monocular.py [--threads 2] [--reps 3] [--skip-default]``.
 from __future__ import annotations
 
 import argparse
-import contextlib
 
 import torch
-from common import count_flops, print_machine, rate_line, rel_err, timeit
+from common import MODE_HELP, MODES, count_flops, model_variants, print_machine, rate_line, rel_err, rel_l2, timeit
 
 from mono3r.models.monocular import MoGeV1
 
@@ -34,7 +33,9 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--skip-default", action="store_true", help="only the 224x224 / 256-token case")
+    ap.add_argument("--modes", default=",".join(MODES), help=MODE_HELP)
     args = ap.parse_args()
+    modes = args.modes.split(",")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     rates = print_machine(args.threads)
@@ -44,19 +45,17 @@ def main():
     if not args.skip_default:
         cases.append(("224x224, level 9 (2551 tokens)", model.tokens_for_level(9)))
     res = {}
-    for mode in ("fp32", "bf16-autocast", "bf16-weights"):
-        if mode == "bf16-weights":
-            model.half_precision_(torch.bfloat16)
-        ctx = (
-            (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if mode == "bf16-autocast" else contextlib.nullcontext
-        )
+    with torch.inference_mode():
+        # Counted on the plain model: FlopCounterMode does not see the packed kernels.
+        flops_of = {tokens: count_flops(lambda tokens=tokens: model(x, tokens)) for _, tokens in cases}
+    for mode, model_m, ctx in model_variants(model, modes):
         for name, tokens in cases:
 
-            def run(ctx=ctx, tokens=tokens):
+            def run(ctx=ctx, tokens=tokens, model_m=model_m):
                 with torch.inference_mode(), ctx():
-                    return model(x, tokens)
+                    return model_m(x, tokens)
 
-            flops = count_flops(run)
+            flops = flops_of[tokens]
             sec = timeit(run, reps=args.reps if tokens <= 256 else 1)
             res[(mode, name)] = run()
             rate = flops / sec / 1e9
@@ -65,12 +64,14 @@ def main():
                 f"{rate_line(rates, mode, rate)}"
             )
     for name, _ in cases:
-        for mode in ("bf16-autocast", "bf16-weights"):
+        for mode in modes[1:] if "fp32" in modes else []:
             a, b = res[(mode, name)], res[("fp32", name)]
             flips = ((a.mask > 0.5) != (b.mask > 0.5)).float().mean().item()
             print(
-                f"{name:32s} {mode} vs fp32: points {rel_err(a.points, b.points):.2e}  feature "
-                f"{rel_err(a.feature, b.feature):.2e}  mask flips {100 * flips:.3f}%"
+                f"{name:32s} {mode} vs fp32, max|diff|/max|fp32| (||diff||/||fp32||): points "
+                f"{rel_err(a.points, b.points):.1e} ({rel_l2(a.points, b.points):.1e})  feature "
+                f"{rel_err(a.feature, b.feature):.1e} ({rel_l2(a.feature, b.feature):.1e})  "
+                f"mask flips {100 * flips:.3f}%"
             )
 
 

@@ -1,16 +1,16 @@
 """Pairwise branch latency on this CPU: full-size DUSt3R, random weights, fp32 and bf16 autocast.
 
 Prints per-pair latency, FLOPs, achieved GFLOP/s and the fraction of the machine's matmul rate
-measured in the same run. Usage: ``python bench/pairwise.py [--threads 2] [--reps 3]``.
+measured in the same run, per mode (see ``--help``), and each mode's difference from fp32.
+Usage: ``python bench/pairwise.py [--threads 2] [--reps 3] [--modes fp32,fp32-cpu,...]``.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 
 import torch
-from common import count_flops, print_machine, rate_line, rel_err, timeit
+from common import MODE_HELP, MODES, count_flops, model_variants, print_machine, rate_line, rel_err, rel_l2, timeit
 
 from mono3r.models import PairwiseConfig, PairwiseNet
 
@@ -25,29 +25,27 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--modes", default=",".join(MODES), help=MODE_HELP)
+    ap.add_argument("--cases", default="0,1", help="0: 224 linear, 1: 512x384 dpt")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     rates = print_machine(args.threads)
-    for name, kw, (h, w) in CASES:
+    modes = args.modes.split(",")
+    for case in args.cases.split(","):
+        name, kw, (h, w) = CASES[int(case)]
         net = PairwiseNet(PairwiseConfig(**kw)).eval()
         x1, x2 = torch.rand(1, 3, h, w) * 2 - 1, torch.rand(1, 3, h, w) * 2 - 1
         results = {}
-        # bf16-weights last: it casts the transformer in place (heads stay fp32).
-        for mode in ("fp32", "bf16-autocast", "bf16-weights"):
-            if mode == "bf16-weights":
-                net.half_precision_(torch.bfloat16)
-            ctx = (
-                (lambda: torch.autocast("cpu", dtype=torch.bfloat16))
-                if mode == "bf16-autocast"
-                else contextlib.nullcontext
-            )
+        with torch.inference_mode():
+            # Counted on the plain model: FlopCounterMode does not see the packed kernels.
+            flops = count_flops(lambda net=net, x1=x1, x2=x2: net(x1, x2))
+        for mode, net_m, ctx in model_variants(net, modes):
 
-            def run(ctx=ctx, net=net, x1=x1, x2=x2):
+            def run(ctx=ctx, net=net_m, x1=x1, x2=x2):
                 with torch.inference_mode(), ctx():
                     return net(x1, x2)
 
-            flops = count_flops(run)
             sec = timeit(run, reps=args.reps)
             results[mode] = run()
             rate = flops / sec / 1e9
@@ -55,11 +53,14 @@ def main():
                 f"{name:46s} {mode:13s}: {sec:6.3f} s/pair  {flops / 1e9:6.1f} GFLOP  {rate:6.1f} GFLOP/s "
                 f"{rate_line(rates, mode, rate)}"
             )
-        for mode in ("bf16-autocast", "bf16-weights"):
+        for mode in modes[1:] if "fp32" in modes else []:
             a, b = results[mode], results["fp32"]
             print(
-                f"{'':46s} {mode} vs fp32 (max|diff|/max|fp32|): pts1 {rel_err(a.pts1, b.pts1):.2e}  "
-                f"pts2 {rel_err(a.pts2, b.pts2):.2e}  conf1 {rel_err(a.conf1, b.conf1):.2e}"
+                f"{'':46s} {mode} vs fp32, max|diff|/max|fp32| (||diff||/||fp32||): "
+                + "  ".join(
+                    f"{k} {rel_err(getattr(a, k), getattr(b, k)):.1e} ({rel_l2(getattr(a, k), getattr(b, k)):.1e})"
+                    for k in ("pts1", "pts2", "conf1", "conf2")
+                )
             )
 
 

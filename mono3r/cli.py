@@ -87,9 +87,11 @@ def _cmd_synth(args) -> int:
 
 def _cmd_eval(args) -> int:
     from .eval.runner import evaluate
+    from .models.cpu_inference import optimize_for_cpu_inference_
     from .multiview.reconstruct import load_model
 
     model = load_model(args.checkpoint, args.mono)
+    optimize_for_cpu_inference_(model)  # evaluation runs on CPU
     summary = evaluate(
         args.benchmark,
         args.root,

@@ -15,6 +15,7 @@ Conventions
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import asdict, dataclass, field
 
@@ -277,7 +278,7 @@ class PairwiseNet(nn.Module):
             transposed = self._transposed(true_shape, h, w)
             transposed = transposed if bool(transposed.any()) else None
         x, pos = self.patch_embed(img, transposed)
-        rope = rope_table(pos, self.cfg.enc_embed_dim // self.cfg.enc_num_heads, self.cfg.rope_base)
+        rope = rope_table(pos, self.cfg.enc_embed_dim // self.cfg.enc_num_heads, self.cfg.rope_base).to(x.dtype)
         for blk in self.enc_blocks:
             x = blk(x, rope)
         return PairwiseEncoding(self.enc_norm(x), pos, true_shape, (h, w), transposed)
@@ -296,9 +297,9 @@ class PairwiseNet(nn.Module):
     ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """Token lists the heads read: ``[enc_out, block_0, ..., dec_norm(block_{L-1})]`` per view."""
         hd = self.cfg.dec_embed_dim // self.cfg.dec_num_heads
-        r1 = rope_table(enc1.positions, hd, self.cfg.rope_base)
-        r2 = rope_table(enc2.positions, hd, self.cfg.rope_base)
         f1, f2 = self.decoder_embed(enc1.tokens), self.decoder_embed(enc2.tokens)
+        r1 = rope_table(enc1.positions, hd, self.cfg.rope_base).to(f1.dtype)
+        r2 = rope_table(enc2.positions, hd, self.cfg.rope_base).to(f2.dtype)
         out1, out2 = [enc1.tokens], [enc2.tokens]
         for blk1, blk2 in zip(self.dec_blocks, self.dec_blocks2):
             # Lockstep: both blocks read the other view's tokens from the previous layer.
@@ -314,7 +315,7 @@ class PairwiseNet(nn.Module):
         h, w = enc.image_hw
         dev = tokens[0].device.type
         # Heads run in their own (float32) precision, as upstream: autocast off ("meta" has none).
-        head_dtype = next(head.parameters()).dtype
+        head_dtype = next(itertools.chain(head.parameters(), head.buffers())).dtype  # buffers: packed heads
         with torch.autocast(device_type=dev if dev != "meta" else "cpu", enabled=False):
             tokens = [t.to(head_dtype) for t in tokens]
             transposed = enc.transposed

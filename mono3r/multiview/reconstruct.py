@@ -10,6 +10,7 @@ import torch
 from ..io.images import View, load_images
 from ..io.scene import Scene
 from ..models import Mono3R, PairwiseNet
+from ..models.cpu_inference import optimize_for_cpu_inference_
 from .align import global_align
 from .inference import pair_bytes, run_pairs
 from .pairs import make_pairs, max_images_for
@@ -63,7 +64,12 @@ def reconstruct(
     memory_gb: float | None = None,
     progress: bool = True,
 ) -> Scene:
-    """Reconstruct a scene from images (a folder or a list of files)."""
+    """Reconstruct a scene from images (a folder or a list of files).
+
+    A model loaded here from ``checkpoint`` is ours to convert: on CPU it gets
+    :func:`~mono3r.models.cpu_inference.optimize_for_cpu_inference_` (packed GEMM weights,
+    channels-last convs). A ``model`` passed in is used as it is.
+    """
     timings = {}
     t0 = time.perf_counter()
     if model is None:
@@ -75,6 +81,8 @@ def reconstruct(
             # autocast, which re-casts every weight on every call.
             model.half_precision_(torch.bfloat16 if dtype == "bf16" else torch.float16)
             dtype = None
+        if torch.device(device).type == "cpu" and dtype is None:
+            optimize_for_cpu_inference_(model)
     pairwise = model.pairwise if isinstance(model, Mono3R) else model
     trained = max(pairwise.cfg.img_size)
     if trained in (224, 512) and size > trained:

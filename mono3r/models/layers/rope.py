@@ -14,10 +14,17 @@ import torch
 
 @dataclass
 class RopeTable:
-    """Per-token cos/sin factors, shaped ``(B, 1, N, head_dim)`` to broadcast over heads."""
+    """Per-token factors, shaped ``(B, 1, N, head_dim)`` to broadcast over heads.
+
+    ``sin`` carries the rotation's sign (negative on the first and third quarters of the
+    channels), so that applying it takes one gather and one fused multiply-add.
+    """
 
     cos: torch.Tensor
     sin: torch.Tensor
+
+    def to(self, dtype: torch.dtype) -> RopeTable:
+        return RopeTable(self.cos.to(dtype), self.sin.to(dtype))
 
 
 def rope_table(positions: torch.Tensor, head_dim: int, base: float = 100.0) -> RopeTable:
@@ -31,15 +38,21 @@ def rope_table(positions: torch.Tensor, head_dim: int, base: float = 100.0) -> R
     inv_freq = 1.0 / (base ** (torch.arange(0, half, 2, device=positions.device).float() / half))
     ang = positions.float()[..., None] * inv_freq  # (B, N, 2, half/2)
     ang = torch.cat((ang, ang), dim=-1).flatten(-2)  # (B, N, head_dim): [row | col]
-    return RopeTable(cos=ang.cos()[:, None], sin=ang.sin()[:, None])
+    sign = torch.ones(4, 1, device=positions.device)
+    sign[0::2] = -1
+    sign = sign.expand(4, head_dim // 4).flatten()
+    return RopeTable(cos=ang.cos()[:, None], sin=(ang.sin() * sign)[:, None])
 
 
 def apply_rope(x: torch.Tensor, table: RopeTable) -> torch.Tensor:
-    """Rotate ``x`` of shape ``(B, heads, N, head_dim)`` by the table's angles."""
+    """Rotate ``x`` of shape ``(..., B, heads, N, head_dim)`` by the table's angles.
+
+    Leading dimensions broadcast, so queries and keys can be rotated in one call.
+    """
     q = x.shape[-1] // 4
     a, b, c, d = x.split(q, dim=-1)
-    rotated = torch.cat((-b, a, -d, c), dim=-1)
-    return x * table.cos.to(x.dtype) + rotated * table.sin.to(x.dtype)
+    swapped = torch.cat((b, a, d, c), dim=-1)
+    return torch.addcmul(x * table.cos.to(x.dtype), swapped, table.sin.to(x.dtype))
 
 
 def grid_positions(batch: int, h: int, w: int, device=None) -> torch.Tensor:

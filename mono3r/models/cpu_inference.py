@@ -1,0 +1,110 @@
+"""Inference-only weight layouts for x86 CPUs: :func:`optimize_for_cpu_inference_`.
+
+Two changes, both what ``torch.compile``'s CPU "freezing" pass does, applied in eager mode:
+
+1. Linear layers get pre-packed weights (:class:`PackedLinear`). A GEMM library spends part
+   of every call re-arranging the weight matrix into the blocked layout its micro-kernels
+   read; packing once, ahead of time, saves that. float32 weights go to MKL's packed-GEMM
+   format, bfloat16 weights to oneDNN's blocked format (AMX kernels). On this project's
+   2-core Sapphire Rapids machine the ViT-L linear layers go from ~285 to ~335 GFLOP/s in
+   float32 and from ~1800 to ~2200 in bfloat16 (isolated GEMMs, ``bench/pairwise.py`` for
+   whole networks). The packed copy replaces the weight, so memory does not grow.
+2. Convolution weights are stored channels-last, so oneDNN picks its channels-last kernels
+   and activations stay channels-last through the conv heads: the DPT head's 3x3 convs go
+   from ~230 to ~300 GFLOP/s.
+
+Results equal the unconverted model to rounding (summation order differs). The conversion
+is one-way: packed layers have no ``weight`` parameter, so the model can neither be trained
+nor saved, copied or pickled afterwards. Do those before converting.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+# The row count the packing is tuned for; any row count is computed correctly.
+_PACK_ROWS = 392
+
+
+def cpu_packing_available() -> bool:
+    """True where the packed kernels exist (x86 builds of PyTorch with MKL and oneDNN)."""
+    return torch.backends.mkl.is_available() and torch.backends.mkldnn.is_available()
+
+
+class PackedLinear(nn.Module):
+    """``y = x W^T + b`` with ``W`` pre-packed; ``x (..., in_features)`` -> ``(..., out_features)``.
+
+    CPU inference only: inputs must have the weight's dtype, and no autograd runs through it.
+    """
+
+    def __init__(self, linear: nn.Linear):
+        super().__init__()
+        w = linear.weight.detach()
+        self.in_features, self.out_features = linear.in_features, linear.out_features
+        self.dtype = w.dtype
+        if w.dtype == torch.float32:
+            packed = torch.ops.mkl._mkl_reorder_linear_weight(w, _PACK_ROWS)
+        elif w.dtype == torch.bfloat16:
+            packed = torch.ops.mkldnn._reorder_linear_weight(w, _PACK_ROWS)
+        else:
+            raise TypeError(f"PackedLinear supports float32 and bfloat16 weights, got {w.dtype}")
+        self.register_buffer("packed", packed, persistent=False)
+        bias = None if linear.bias is None else linear.bias.detach().to(w.dtype)
+        self.register_buffer("bias", bias, persistent=False)
+        # MKL's entry point reads only the shape of the original weight: a zero-stride view.
+        self._shape_only = torch.empty((), dtype=w.dtype).expand(self.out_features, self.in_features)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dtype != self.dtype or x.device.type != "cpu" or (torch.is_grad_enabled() and x.requires_grad):
+            raise RuntimeError(
+                f"PackedLinear is for CPU inference on {self.dtype} inputs; got {x.dtype} on {x.device}"
+                + (" with autograd" if x.requires_grad else "")
+                + " (load a fresh model to train, or to run on another device or under autocast)"
+            )
+        x = x.contiguous()
+        if self.dtype == torch.float32:
+            rows = x.numel() // self.in_features
+            return torch.ops.mkl._mkl_linear(x, self.packed, self._shape_only, self.bias, rows)
+        return torch.ops.mkldnn._linear_pointwise(x, self.packed, self.bias, "none", [], "")
+
+    def __deepcopy__(self, memo):
+        # The packed buffer is opaque library memory: a tensor copy would not keep its layout.
+        raise TypeError("a model converted by optimize_for_cpu_inference_ cannot be copied; copy it before converting")
+
+    def __getstate__(self):
+        raise TypeError("a model converted by optimize_for_cpu_inference_ cannot be pickled; save it before converting")
+
+    def extra_repr(self) -> str:
+        return f"in_features={self.in_features}, out_features={self.out_features}, dtype={self.dtype}"
+
+
+def optimize_for_cpu_inference_(module: nn.Module, min_features: int = 256) -> int:
+    """Convert ``module`` in place for CPU inference (see the module docstring); puts it in
+    eval mode.
+
+    Every CPU ``nn.Linear`` whose weight is float32 or bfloat16 and whose in/out widths are at
+    least ``min_features`` becomes a :class:`PackedLinear` (smaller GEMMs are too short for
+    packing to pay); conv weights become channels-last. Returns the number of packed layers;
+    where :func:`cpu_packing_available` is false only the conv layout changes.
+    """
+    module.eval()
+    for m in module.modules():
+        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)) and m.weight.device.type == "cpu":
+            m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last)
+    if not cpu_packing_available():
+        return 0
+    packed: dict[int, PackedLinear] = {}  # a layer shared by two parents is packed once
+    for parent in list(module.modules()):
+        for name, child in list(parent.named_children()):
+            if id(child) in packed:
+                setattr(parent, name, packed[id(child)])
+            elif (
+                isinstance(child, nn.Linear)
+                and child.weight.device.type == "cpu"
+                and child.weight.dtype in (torch.float32, torch.bfloat16)
+                and min(child.in_features, child.out_features) >= min_features
+            ):
+                packed[id(child)] = PackedLinear(child)
+                setattr(parent, name, packed[id(child)])
+    return len(packed)
