@@ -17,6 +17,7 @@ from monocular import VITL_V1
 from pairwise import LARGE
 
 from mono3r.models import MoGeV1, Mono3R, PairwiseConfig, PairwiseNet
+from mono3r.models.cpu_inference import optimize_for_cpu_inference_
 from mono3r.multiview import global_align, make_pairs, run_pairs
 
 
@@ -31,6 +32,7 @@ def main():
     ap.add_argument("--batch-size", type=int, default=4)
     ap.add_argument("--reencode-pairs", type=int, default=6)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--plain", action="store_true", help="skip optimize_for_cpu_inference_ (what reconstruct does)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -45,6 +47,8 @@ def main():
         b.fill_(0.5)
     torch.nn.init.normal_(model.refiner.delta_head[-1].weight, std=1e-3)
     model.eval()
+    if not args.plain:
+        optimize_for_cpu_inference_(model)
     print(
         f"weights loaded ({args.dtype}; bf16 = transformer weights in bf16, heads and refiner fp32): "
         f"peak RSS {peak_rss_gb():.2f} GB"

@@ -20,6 +20,8 @@ nor saved, copied or pickled afterwards. Do those before converting.
 
 from __future__ import annotations
 
+import collections
+
 import torch
 from torch import nn
 
@@ -94,17 +96,29 @@ def optimize_for_cpu_inference_(module: nn.Module, min_features: int = 256) -> i
             m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last)
     if not cpu_packing_available():
         return 0
-    packed: dict[int, PackedLinear] = {}  # a layer shared by two parents is packed once
-    for parent in list(module.modules()):
-        for name, child in list(parent.named_children()):
-            if id(child) in packed:
-                setattr(parent, name, packed[id(child)])
-            elif (
-                isinstance(child, nn.Linear)
-                and child.weight.device.type == "cpu"
-                and child.weight.dtype in (torch.float32, torch.bfloat16)
-                and min(child.in_features, child.out_features) >= min_features
-            ):
-                packed[id(child)] = PackedLinear(child)
-                setattr(parent, name, packed[id(child)])
-    return len(packed)
+    # (parent, name) pairs, not the layers themselves: each replaced layer's weight is freed
+    # as soon as it is swapped out, so the conversion never holds two copies of the model.
+    slots = [
+        (parent, name)
+        for parent in module.modules()
+        for name, child in parent.named_children()
+        if isinstance(child, nn.Linear)
+        and child.weight.device.type == "cpu"
+        and child.weight.dtype in (torch.float32, torch.bfloat16)
+        and min(child.in_features, child.out_features) >= min_features
+    ]
+    counts = collections.Counter(id(getattr(p, n)) for p, n in slots)
+    shared: dict[int, tuple[nn.Linear, PackedLinear]] = {}  # a layer under two parents: packed once
+    n_packed = 0
+    for parent, name in slots:
+        child = getattr(parent, name)
+        if id(child) in shared:
+            setattr(parent, name, shared[id(child)][1])
+            continue
+        new = PackedLinear(child)
+        n_packed += 1
+        if counts[id(child)] > 1:
+            shared[id(child)] = (child, new)  # keeps the layer (and its id) alive until done
+        setattr(parent, name, new)
+        del child
+    return n_packed

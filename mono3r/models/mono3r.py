@@ -162,7 +162,9 @@ class Mono3R(nn.Module):
         out = self.monocular((image.float() + 1) / 2, mono_num_tokens(h, w))
         valid = out.valid
         points = torch.where(valid[..., None], out.points.float(), torch.zeros_like(out.points.float()))
-        return MonoPrediction(points, valid, feature_to_image(out.feature.float(), (h, w), valid))
+        feature = feature_to_image(out.feature.float(), (h, w), valid)
+        # Channels-last, as the refiner reads it (made once per image, not once per pair).
+        return MonoPrediction(points, valid, feature.contiguous(memory_format=torch.channels_last))
 
     def encode_images(self, image: torch.Tensor, true_shape: torch.Tensor | None = None) -> ImageCache:
         return ImageCache(image, self.pairwise.encode(image, true_shape), self.monocular_prediction(image))

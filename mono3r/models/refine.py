@@ -50,19 +50,40 @@ class RefinerConfig:
 
 class ConvGRU(nn.Module):
     """The paper's gates: ``z, r = σ(Conv([h, x]) + c)``, ``h̃ = tanh(Conv([r⊙h, x]) + c_h)``,
-    ``h' = (1 - z) ⊙ h + z ⊙ h̃``."""
+    ``h' = (1 - z) ⊙ h + z ⊙ h̃``.
+
+    A zero-padded conv is linear in its input, so ``Conv([h, x]) = Conv_h(h) + Conv_x(x)`` with
+    the weight split by input channels. The gates are evaluated that way: no ``[h, x]``
+    concatenation is built, the ``x`` part of all three gates is one conv
+    (:meth:`input_terms`), and the caller computes the parts of ``x`` that do not change over
+    the iterations once. The parameters keep the plain layout (input channels ``[h | x]``).
+    """
 
     def __init__(self, hidden: int, inp: int):
         super().__init__()
+        self.hidden = hidden
         self.convz = nn.Conv2d(hidden + inp, hidden, 3, padding=1)
         self.convr = nn.Conv2d(hidden + inp, hidden, 3, padding=1)
         self.convh = nn.Conv2d(hidden + inp, hidden, 3, padding=1)
 
-    def forward(self, h, x, cz, cr, ch):
-        hx = torch.cat([h, x], dim=1)
-        z = torch.sigmoid(self.convz(hx) + cz)
-        r = torch.sigmoid(self.convr(hx) + cr)
-        h_tilde = torch.tanh(self.convh(torch.cat([r * h, x], dim=1)) + ch)
+    def input_terms(self, x: torch.Tensor, start: int = 0, bias: bool = False) -> torch.Tensor:
+        """The three gates' convs of ``x (B, C, h, w)``, input channels ``start .. start + C``
+        of ``x``'s part of the gate input; plus the biases if ``bias``. ``(B, 3 * hidden, h, w)``
+        in ``[z | r | h̃]`` order."""
+        lo, hi = self.hidden + start, self.hidden + start + x.shape[1]
+        gates = (self.convz, self.convr, self.convh)
+        w = torch.cat([g.weight[:, lo:hi] for g in gates])
+        return F.conv2d(x, w, torch.cat([g.bias for g in gates]) if bias else None, padding=1)
+
+    def forward(self, h: torch.Tensor, x_terms: torch.Tensor) -> torch.Tensor:
+        """``h (B, hidden, h, w)``; ``x_terms``: everything that does not depend on ``h`` (the
+        :meth:`input_terms` of the input, biases and context), ``(B, 3 * hidden, h, w)``."""
+        n = self.hidden
+        xz, xr, xh = x_terms.chunk(3, dim=1)
+        hz, hr = F.conv2d(h, torch.cat([self.convz.weight[:, :n], self.convr.weight[:, :n]]), padding=1).chunk(2, 1)
+        z = torch.sigmoid(hz + xz)
+        r = torch.sigmoid(hr + xr)
+        h_tilde = torch.tanh(F.conv2d(r * h, self.convh.weight[:, :n], padding=1) + xh)
         return (1 - z) * h + z * h_tilde
 
 
@@ -128,17 +149,30 @@ class Refiner(nn.Module):
         k = scale.to(pts.dtype)[:, None, None, None]
         cur = pts
         m = mono / k
+        # The first conditioning conv (kernel = stride = s) is linear in its input, so it runs
+        # on each input separately with its slice of the weight and the results are summed:
+        # the same value as the conv of the concatenation, without materialising a
+        # 200-channel full-resolution tensor per view (40 MB at 224, 250 MB at 512).
         chw = lambda t: t.permute(0, 3, 1, 2)  # noqa: E731
-        flag = is_ref_view.to(pts.dtype)[:, None, None, None].expand(b, 1, h, w)
-        static = torch.cat([chw(m), mono_feat, pair_feat, conf.clamp_min(1e-6).log()[:, None], image, flag], dim=1)
-        cond = self.cond_encoder(static)
-        cz, cr, ch = self.context(cond).chunk(3, dim=1)
+        first = self.cond_encoder[0]
+        parts = [chw(m), mono_feat, pair_feat, conf.clamp_min(1e-6).log()[:, None], image]
+        cond, c0 = first.bias[:, None, None], 0
+        for part in parts:
+            c1 = c0 + part.shape[1]
+            cond = cond + F.conv2d(part, first.weight[:, c0:c1], stride=s)
+            c0 = c1
+        # The view flag is constant over the image: its conv is a per-view bias.
+        flag = is_ref_view.to(cond.dtype)[:, None, None, None]
+        cond = cond + flag * first.weight[:, c0:].sum((1, 2, 3))[:, None, None]
+        cond = self.cond_encoder[1:](cond)
+        # Context and the gates' conv of the (fixed) conditioning features: once, not per step.
+        fixed = self.context(cond) + self.gru.input_terms(cond, bias=True)
         hidden = torch.tanh(F.avg_pool2d(mono_feat, s))
         out = []
         for _ in range(self.cfg.iters if iters is None else iters):
             p = cur / k
-            x = torch.cat([cond, self.point_encoder(torch.cat([chw(p), chw(m - p)], dim=1))], dim=1)
-            hidden = self.gru(hidden, x, cz, cr, ch)
+            points = self.point_encoder(chw(torch.cat([p, m - p], dim=-1)))
+            hidden = self.gru(hidden, fixed + self.gru.input_terms(points, start=self.cfg.cond_dim))
             delta = F.pixel_shuffle(self.delta_head(hidden), s).permute(0, 2, 3, 1)
             # Update in the caller's units, so a zero residual leaves P^j bit-for-bit unchanged.
             cur = cur + delta * k
@@ -146,18 +180,18 @@ class Refiner(nn.Module):
         return out
 
     def flops_per_view(self, h: int, w: int) -> int:
-        """Multiply-adds x2 of the convolutions for one view at ``h x w`` (analytic)."""
-        total = 0
-        for conv, hh, ww in self._convs(h, w):
-            k = conv.kernel_size[0] * conv.kernel_size[1]
-            total += 2 * conv.in_channels * conv.out_channels * k * hh * ww
-        return total
+        """Multiply-adds x2 of the convolutions for one view at ``h x w`` (analytic, as
+        evaluated: the gates' conv of the conditioning features runs once, not per step)."""
+        cfg = self.cfg
+        px = (h // cfg.stride) * (w // cfg.stride)  # every conv's output is at the GRU resolution
 
-    def _convs(self, h, w):
-        s, n = self.cfg.stride, self.cfg.iters
-        lo = (h // s, w // s)
-        once = [c for c in self.cond_encoder if isinstance(c, nn.Conv2d)] + [self.context]
-        each = [c for c in self.point_encoder if isinstance(c, nn.Conv2d)]
-        each += [self.gru.convz, self.gru.convr, self.gru.convh]
-        each += [c for c in self.delta_head if isinstance(c, nn.Conv2d)]
-        return [(c, *lo) for c in once] + [(c, *lo) for c in each] * n
+        def cost(*convs: nn.Conv2d) -> int:
+            return sum(2 * c.in_channels * c.out_channels * c.kernel_size[0] * c.kernel_size[1] * px for c in convs)
+
+        def convs(seq: nn.Sequential) -> list[nn.Conv2d]:
+            return [c for c in seq if isinstance(c, nn.Conv2d)]
+
+        gate = 2 * cfg.mono_dim * 9 * px  # per input channel, per gate
+        once = cost(*convs(self.cond_encoder), self.context) + 3 * gate * cfg.cond_dim
+        each = cost(*convs(self.point_encoder), *convs(self.delta_head)) + 3 * gate * (cfg.mono_dim + cfg.point_dim)
+        return once + cfg.iters * each
