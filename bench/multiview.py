@@ -32,6 +32,7 @@ def main():
     ap.add_argument("--batch-size", type=int, default=4)
     ap.add_argument("--reencode-pairs", type=int, default=6)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--half-heads", action="store_true", help="with --dtype bf16: pairwise heads in bf16 too")
     ap.add_argument("--plain", action="store_true", help="skip optimize_for_cpu_inference_ (what reconstruct does)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -39,7 +40,7 @@ def main():
     with torch.device("meta"):
         model = Mono3R(PairwiseNet(PairwiseConfig(**LARGE, img_size=(512, 512), head_type="dpt")), MoGeV1(**VITL_V1))
     if args.dtype == "bf16":
-        model.half_precision_(torch.bfloat16)  # transformer weights allocated in bf16 directly
+        model.half_precision_(torch.bfloat16, heads=args.half_heads)  # allocated in bf16 directly
     model = model.to_empty(device="cpu")
     for p in model.parameters():
         torch.nn.init.normal_(p, std=0.02)
@@ -50,7 +51,8 @@ def main():
     if not args.plain:
         optimize_for_cpu_inference_(model)
     print(
-        f"weights loaded ({args.dtype}; bf16 = transformer weights in bf16, heads and refiner fp32): "
+        f"weights loaded ({args.dtype}{' + bf16 pairwise heads' if args.half_heads else ''}; bf16 = transformer "
+        "weights in bf16, refiner and monocular head fp32): "
         f"peak RSS {peak_rss_gb():.2f} GB"
     )
     images = torch.rand(args.views, 3, 224, 224) * 2 - 1

@@ -39,6 +39,7 @@ def _cmd_reconstruct(args) -> int:
         min_conf=args.min_conf,
         device=args.device,
         dtype=args.dtype,
+        half_heads=args.half_heads,
         batch_size=args.batch_size,
         progress=not args.quiet,
     )
@@ -181,7 +182,15 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--iters", type=int, default=14, help="global-alignment iterations (default 14)")
     rec.add_argument("--min-conf", type=float, default=3.0, help="confidence threshold for exported points")
     rec.add_argument("--device", default="cpu", help="cpu | cuda | mps")
-    rec.add_argument("--dtype", choices=["fp32", "bf16", "fp16"], default="fp32", help="autocast for the network")
+    rec.add_argument(
+        "--dtype",
+        choices=["fp32", "bf16", "fp16"],
+        default="fp32",
+        help="precision of the transformers (weights cast once); heads and refiner stay fp32",
+    )
+    rec.add_argument(
+        "--half-heads", action="store_true", help="with --dtype bf16/fp16: run the pairwise heads in it too (faster)"
+    )
     rec.add_argument("--batch-size", type=int, default=4)
     rec.add_argument("--quiet", action="store_true", help="no progress bars")
     rec.set_defaults(func=_cmd_reconstruct)

@@ -19,6 +19,8 @@ from typing import NamedTuple
 import roma
 import torch
 
+from .pointmaps import rotate
+
 
 class Sim3(NamedTuple):
     """``y = s * R @ x + t``; ``s (B,)``, ``R (B, 3, 3)``, ``t (B, 3)``."""
@@ -33,13 +35,13 @@ class Sim3(NamedTuple):
             return (self.s * x.reshape(-1, 3) @ self.R.T + self.t).reshape(x.shape)
         b = x.shape[0]
         flat = x.reshape(b, -1, 3)
-        out = self.s[:, None, None] * flat @ self.R.transpose(1, 2) + self.t[:, None]
+        out = self.s[:, None, None] * rotate(flat, self.R) + self.t[:, None]
         return out.reshape(x.shape)
 
     def inverse_apply(self, y: torch.Tensor) -> torch.Tensor:
         """The inverse map ``x = R^T (y - t) / s`` on ``(B, ..., 3)``."""
         b = y.shape[0]
-        flat = (y.reshape(b, -1, 3) - self.t[:, None]) @ self.R
+        flat = rotate(y.reshape(b, -1, 3) - self.t[:, None], self.R.transpose(1, 2))
         return (flat / self.s[:, None, None]).reshape(y.shape)
 
 

@@ -123,9 +123,11 @@ class Mono3R(nn.Module):
 
         return load_mono3r(path).to(device)
 
-    def half_precision_(self, dtype: torch.dtype = torch.bfloat16) -> Mono3R:
-        """Transformer weights of both branches in ``dtype``; heads and refiner stay float32."""
-        self.pairwise.half_precision_(dtype)
+    def half_precision_(self, dtype: torch.dtype = torch.bfloat16, heads: bool = False) -> Mono3R:
+        """Transformer weights of both branches in ``dtype``; the refiner and the monocular head
+        stay float32, the pairwise heads too unless ``heads`` (they are most of the per-pair
+        cost once the transformers run in half precision)."""
+        self.pairwise.half_precision_(dtype, heads=heads)
         self.monocular.half_precision_(dtype)
         return self
 

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import torch
 from tqdm.auto import tqdm
 
+from ..geometry.pointmaps import rotate
 from ..geometry.sim3 import umeyama
 
 
@@ -263,11 +264,11 @@ def global_align(
         to_known = umeyama(t, known_cam2world[:, :3, 3].to(dt))
         X = to_known.apply(X[None].expand(1, -1, -1, -1).reshape(1, -1, 3)).reshape(X.shape)
         R, t = known_cam2world[:, :3, :3].to(dt), known_cam2world[:, :3, 3].to(dt)
-    depth = ((X - t[:, None]) @ R)[..., 2]
+    depth = rotate(X - t[:, None], R.transpose(1, 2))[..., 2]
 
     def world(depth, focal, R, t):
         cam = torch.stack([depth * a / focal[:, None], depth * b / focal[:, None], depth], dim=-1)
-        return cam @ R.transpose(1, 2) + t[:, None]
+        return rotate(cam, R) + t[:, None]
 
     history = []
     irls = torch.ones_like(prob.weight)
@@ -315,7 +316,7 @@ def global_align(
             if known_cam2world is None:
                 cam = torch.stack([depth * a / focal[:, None], depth * b / focal[:, None], depth], dim=-1)
                 R, t = _rigid(cam, Y, W)
-            Z = (Y - t[:, None]) @ R
+            Z = rotate(Y - t[:, None], R.transpose(1, 2))
             g = (1.0 / focal)[:, None]
             new_depth = (g * (a * Z[..., 0] + b * Z[..., 1]) + Z[..., 2]) / (g * g * (a * a + b * b) + 1)
             depth = torch.where(W > 0, new_depth, depth)

@@ -60,6 +60,7 @@ def reconstruct(
     min_conf: float = 3.0,
     device: str = "cpu",
     dtype: str | None = None,
+    half_heads: bool = False,
     batch_size: int = 4,
     memory_gb: float | None = None,
     progress: bool = True,
@@ -69,6 +70,9 @@ def reconstruct(
     A model loaded here from ``checkpoint`` is ours to convert: on CPU it gets
     :func:`~mono3r.models.cpu_inference.optimize_for_cpu_inference_` (packed GEMM weights,
     channels-last convs). A ``model`` passed in is used as it is.
+
+    ``dtype`` 'bf16' / 'fp16' casts the transformer weights once; ``half_heads`` casts the
+    pairwise heads too (faster decoding, a little less accurate: see ``bench/multiview.py``).
     """
     timings = {}
     t0 = time.perf_counter()
@@ -79,7 +83,7 @@ def reconstruct(
         if dtype in ("bf16", "fp16"):
             # Our own copy: cast the transformer weights once (heads stay float32) instead of
             # autocast, which re-casts every weight on every call.
-            model.half_precision_(torch.bfloat16 if dtype == "bf16" else torch.float16)
+            model.half_precision_(torch.bfloat16 if dtype == "bf16" else torch.float16, heads=half_heads)
             dtype = None
         if torch.device(device).type == "cpu" and dtype is None:
             optimize_for_cpu_inference_(model)
