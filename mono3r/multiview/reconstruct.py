@@ -76,6 +76,7 @@ def reconstruct(
     """
     timings = {}
     t0 = time.perf_counter()
+    dtype = None if dtype == "fp32" else dtype  # the CLI's default spelling of "no half precision"
     if model is None:
         if checkpoint is None:
             raise ValueError("reconstruct needs a checkpoint (or a model)")
