@@ -38,9 +38,7 @@ def rope_table(positions: torch.Tensor, head_dim: int, base: float = 100.0) -> R
     inv_freq = 1.0 / (base ** (torch.arange(0, half, 2, device=positions.device).float() / half))
     ang = positions.float()[..., None] * inv_freq  # (B, N, 2, half/2)
     ang = torch.cat((ang, ang), dim=-1).flatten(-2)  # (B, N, head_dim): [row | col]
-    sign = torch.ones(4, 1, device=positions.device)
-    sign[0::2] = -1
-    sign = sign.expand(4, head_dim // 4).flatten()
+    sign = torch.tensor([-1.0, 1.0, -1.0, 1.0], device=positions.device).repeat_interleave(head_dim // 4)
     return RopeTable(cos=ang.cos()[:, None], sin=(ang.sin() * sign)[:, None])
 
 
