@@ -27,6 +27,20 @@ def parity_file(*parts: str) -> Path:
     return p
 
 
+def tiny_checkpoints() -> dict[str, Path]:
+    """The tiny parity DUSt3R (DPT head) and MoGe v1 checkpoints, as ``Mono3R.from_checkpoints`` kwargs."""
+    return {
+        "pairwise": parity_file("dust3r", "models", "tiny_dpt.pth"),
+        "monocular": parity_file("moge", "tiny_v1", "model.pt"),
+    }
+
+
+def tiny_checkpoint_args() -> list[str]:
+    """The same two checkpoints as ``--checkpoint PATH --mono PATH`` command-line arguments."""
+    paths = tiny_checkpoints()
+    return ["--checkpoint", str(paths["pairwise"]), "--mono", str(paths["monocular"])]
+
+
 def assert_close_rel(actual: torch.Tensor, ref: torch.Tensor, rel: float = 1e-4, name: str = ""):
     """``max|a - b| <= rel * max|ref|`` (the parity README's per-tensor criterion)."""
     assert tuple(actual.shape) == tuple(ref.shape), f"{name}: shape {tuple(actual.shape)} != {tuple(ref.shape)}"

@@ -9,7 +9,7 @@ import pickle
 
 import pytest
 import torch
-from conftest import parity_file
+from conftest import parity_file, tiny_checkpoints
 
 from mono3r.checkpoints import CheckpointError, ModelStringError, load_pairwise, parse_model_string, save_pairwise
 from mono3r.checkpoints.dust3r import config_from_kwargs
@@ -196,9 +196,7 @@ def test_info_describes_every_format(tmp_path, capsys):
     from mono3r.cli import main
     from mono3r.models import Mono3R
 
-    m = Mono3R.from_checkpoints(
-        pairwise=parity_file("dust3r", "models", "tiny_dpt.pth"), monocular=parity_file("moge", "tiny_v1", "model.pt")
-    )
+    m = Mono3R.from_checkpoints(**tiny_checkpoints())
     ours = m.save(tmp_path / "m.safetensors")
     for path, expect in [
         (parity_file("dust3r", "models", "tiny_linear.pth"), "765,040"),

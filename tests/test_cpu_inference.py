@@ -7,7 +7,7 @@ import copy
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import assert_close_rel, parity_file
+from conftest import assert_close_rel, parity_file, tiny_checkpoints
 from torch import nn
 
 from mono3r.checkpoints import load_monocular, load_pairwise
@@ -92,9 +92,7 @@ def test_optimized_monocular_matches_plain(version):
 
 
 def test_optimized_mono3r_matches_plain_in_bf16():
-    kw = dict(
-        pairwise=parity_file("dust3r", "models", "tiny_dpt.pth"), monocular=parity_file("moge", "tiny_v1", "model.pt")
-    )
+    kw = tiny_checkpoints()
     ref_m = Mono3R.from_checkpoints(**kw).eval().half_precision_(torch.bfloat16)
     m = Mono3R.from_checkpoints(**kw).half_precision_(torch.bfloat16)
     optimize_for_cpu_inference_(m, min_features=1)

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import parity_file
+from conftest import parity_file, tiny_checkpoint_args
 
 from mono3r.data.synthetic import intrinsics, look_at, make_scene, render_view
 from mono3r.eval.benchmarks import KINECT_K, load_7scenes, load_nrgbd, sample_frames, write_7scenes, write_nrgbd
@@ -75,10 +75,7 @@ def test_eval_synthetic_end_to_end(tmp_path, capsys):
         "eval",
         "--benchmark",
         "synthetic",
-        "--checkpoint",
-        str(parity_file("dust3r", "models", "tiny_dpt.pth")),
-        "--mono",
-        str(parity_file("moge", "tiny_v1", "model.pt")),
+        *tiny_checkpoint_args(),
         "--out",
         str(tmp_path),
         "--frames",

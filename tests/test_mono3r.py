@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import parity_file
+from conftest import parity_file, tiny_checkpoints
 
 from mono3r.checkpoints import load_pairwise
 from mono3r.geometry import umeyama
@@ -17,9 +17,7 @@ LARGE = dict(enc_embed_dim=1024, enc_depth=24, enc_num_heads=16, dec_embed_dim=7
 
 @pytest.fixture(scope="module")
 def model():
-    return Mono3R.from_checkpoints(
-        pairwise=parity_file("dust3r", "models", "tiny_dpt.pth"), monocular=parity_file("moge", "tiny_v1", "model.pt")
-    ).eval()
+    return Mono3R.from_checkpoints(**tiny_checkpoints()).eval()
 
 
 def _images(seed=0, b=1, h=64, w=64):
@@ -225,9 +223,7 @@ def test_half_precision_trunks_keep_float32_outputs():
     assert out.pts1.dtype == torch.float32 and out.feat1.dtype == torch.float32
     assert (out.pts1 - ref.pts1).abs().max() / ref.pts1.abs().max() < 5e-2
     assert (out.conf2 - ref.conf2).abs().max() / ref.conf2.abs().max() < 1e-2
-    m = Mono3R.from_checkpoints(
-        pairwise=parity_file("dust3r", "models", "tiny_dpt.pth"), monocular=parity_file("moge", "tiny_v1", "model.pt")
-    ).eval()
+    m = Mono3R.from_checkpoints(**tiny_checkpoints()).eval()
     with torch.no_grad():
         a = m(x1, x2)
         m.half_precision_(torch.bfloat16)

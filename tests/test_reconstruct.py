@@ -8,7 +8,7 @@ import numpy as np
 import PIL.Image
 import pytest
 import torch
-from conftest import parity_file
+from conftest import parity_file, tiny_checkpoint_args, tiny_checkpoints
 
 from mono3r.cli import main
 from mono3r.io.scene import Scene
@@ -31,10 +31,7 @@ def reconstruction(photos, tmp_path_factory):
         [
             "reconstruct",
             str(photos),
-            "--checkpoint",
-            str(parity_file("dust3r", "models", "tiny_dpt.pth")),
-            "--mono",
-            str(parity_file("moge", "tiny_v1", "model.pt")),
+            *tiny_checkpoint_args(),
             "--out",
             str(out),
             "--size",
@@ -178,3 +175,18 @@ def test_memory_limit_says_how_many_images_fit(photos):
         reconstruct(
             photos, checkpoint=parity_file("dust3r", "models", "tiny_dpt.pth"), size=64, memory_gb=1e-4, progress=False
         )
+
+
+@pytest.mark.parametrize("dtype", [None, "fp32", "bf16"])
+def test_reconstruct_converts_its_own_model_for_cpu(photos, monkeypatch, dtype):
+    """Every precision reconstruct offers on CPU, the CLI's default 'fp32' included, runs the
+    packed model it loaded."""
+    import importlib
+
+    rec = importlib.import_module("mono3r.multiview.reconstruct")  # the package exports a function of that name
+
+    converted = []
+    real = rec.optimize_for_cpu_inference_
+    monkeypatch.setattr(rec, "optimize_for_cpu_inference_", lambda m: converted.append(m) or real(m))
+    rec.reconstruct(photos, checkpoint=tiny_checkpoints()["pairwise"], size=64, dtype=dtype, iters=1, progress=False)
+    assert len(converted) == 1

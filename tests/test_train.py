@@ -9,7 +9,7 @@ import sys
 
 import pytest
 import torch
-from conftest import REPO_ROOT, parity_file
+from conftest import REPO_ROOT, tiny_checkpoint_args, tiny_checkpoints
 
 from mono3r.data import PairDataset, write_dataset
 from mono3r.models import Mono3R
@@ -24,9 +24,7 @@ def data(tmp_path_factory):
 
 
 def _model():
-    return Mono3R.from_checkpoints(
-        pairwise=parity_file("dust3r", "models", "tiny_dpt.pth"), monocular=parity_file("moge", "tiny_v1", "model.pt")
-    )
+    return Mono3R.from_checkpoints(**tiny_checkpoints())
 
 
 def test_train_decreases_loss_freezes_and_resumes(data, tmp_path):
@@ -70,10 +68,7 @@ def test_torchrun_two_processes(data, tmp_path):
         "train",
         "--data",
         str(data),
-        "--checkpoint",
-        str(parity_file("dust3r", "models", "tiny_dpt.pth")),
-        "--mono",
-        str(parity_file("moge", "tiny_v1", "model.pt")),
+        *tiny_checkpoint_args(),
         "--out",
         str(out),
         "--steps",
