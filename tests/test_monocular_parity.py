@@ -68,6 +68,15 @@ def _hook_outputs(model, names, pre_names=()):
     return got, handles
 
 
+def _assert_stored_intermediates(got: dict, V, prefix: str) -> None:
+    """Every stored vector under ``prefix`` (at least 10) matches the hooked tensor of its name."""
+    stored = [k for k in V if k.startswith(prefix)]
+    assert len(stored) >= 10
+    for key in stored:
+        name = key[len(prefix) :]
+        assert_close_moge(got[name][: V[key].shape[0]], V[key], key)
+
+
 @pytest.mark.parametrize("image", ["A", "L", "P"])
 def test_v1_intermediates(image):
     model, V, x = _model(1), _vectors(1), _images()[image]
@@ -83,12 +92,7 @@ def test_v1_intermediates(image):
     for j, (tokens, cls) in enumerate(got.pop("head.input")):
         got[f"head.input.hidden_states.{j}.patch_tokens"] = tokens
         got[f"head.input.hidden_states.{j}.class_token"] = cls
-    pre = f"v1/inter/{image}/"
-    stored = [k for k in V if k.startswith(pre)]
-    assert len(stored) >= 10
-    for key in stored:
-        name = key[len(pre) :]
-        assert_close_moge(got[name][: V[key].shape[0]], V[key], key)
+    _assert_stored_intermediates(got, V, f"v1/inter/{image}/")
 
 
 @pytest.mark.parametrize("image", ["A", "L", "P"])
@@ -109,12 +113,7 @@ def test_v2_intermediates(image):
         got[f"neck.output.{lvl}"] = t
     for head in ("points_head", "mask_head", "normal_head"):
         got[f"{head}.output.4"] = got.pop(head)[4]
-    pre = f"v2/inter/{image}/"
-    stored = [k for k in V if k.startswith(pre)]
-    assert len(stored) >= 10
-    for key in stored:
-        name = key[len(pre) :]
-        assert_close_moge(got[name][: V[key].shape[0]], V[key], key)
+    _assert_stored_intermediates(got, V, f"v2/inter/{image}/")
 
 
 @pytest.mark.parametrize("version", [1, 2])
