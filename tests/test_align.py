@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import roma
 import torch
 
@@ -51,9 +52,11 @@ def _pose_errors(res, c2w):
     return rot.max().item(), cerr.item(), sim.s.item()
 
 
-def test_exact_pairs_recover_poses_and_focal():
+@pytest.mark.parametrize("graph", ["complete", "swin-2", "oneref-0"])
+def test_exact_pairs_recover_poses_and_focal(graph):
     depth, K, c2w = _scene()
-    res = global_align(_pairs(depth, K, c2w), iters=10)
+    pairs = _pairs(depth, K, c2w, graph=graph)
+    res = global_align(pairs, iters=10)
     rot, cerr, s = _pose_errors(res, c2w)
     assert rot < 0.1
     assert cerr < 1e-3 * 2
@@ -61,6 +64,11 @@ def test_exact_pairs_recover_poses_and_focal():
     # depth is right up to the global scale
     torch.testing.assert_close(res.depth.double() * s, depth, rtol=1e-3, atol=1e-3)
     assert res.history[-1]["loss"] < 1e-3
+    # each pair's fitted scale is its true scale, up to the one global gauge
+    g = torch.Generator().manual_seed(1)
+    true = 0.5 + 1.5 * torch.rand(len(pairs.edges), generator=g, dtype=torch.float64)
+    ratio = res.edge_scale.double() / true
+    assert (ratio / ratio.mean() - 1).abs().max() < 1e-3
 
 
 def test_noise_and_an_outlier_pair_degrade_gracefully():
@@ -93,8 +101,6 @@ def test_min_conf_and_disconnected_graph():
     pairs = _pairs(depth, K, c2w)
     keep = [e for e, (i, j) in enumerate(pairs.edges.tolist()) if 4 not in (i, j)]
     sub = PairPredictions(pairs.edges[keep], pairs.pts1[keep], pairs.pts2[keep], pairs.conf1[keep], pairs.conf2[keep])
-    import pytest
-
     with pytest.raises(ValueError, match="appear in no pair"):
         global_align(sub, n_views=5)
     res = global_align(pairs, iters=2, min_conf=2.0)

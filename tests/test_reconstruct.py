@@ -61,22 +61,33 @@ def test_outputs_open_in_their_readers(reconstruction):
     assert len(ply.vertices) == 4 * 48 * 64
     glb = trimesh.load(out / "scene.glb")
     assert "points" in glb.geometry and sum(k.startswith("camera_") for k in glb.geometry) == 4
-    # COLMAP: pycolmap reads it, and a 3D point reprojects onto its 2D observation
+    # COLMAP: pycolmap reads it; every 3D point lies in front of its camera and reprojects
+    # onto its 2D observation; the points left out are exactly those behind their camera
     rec = pycolmap.Reconstruction(str(out / "colmap"))
-    assert rec.num_images() == 4 and rec.num_points3D() > 0
-    pid, p3 = next(iter(rec.points3D.items()))
-    el = p3.track.elements[0]
-    image = rec.images[el.image_id]
-    xy = image.points2D[el.point2D_idx].xy
-    cam = rec.cameras[image.camera_id]
-    world_to_cam = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
-    proj = cam.img_from_cam(world_to_cam * p3.xyz)
-    assert np.abs(np.asarray(proj).reshape(-1)[:2] - np.asarray(xy)).max() < 1e-2
-    # COLMAP text files parse and agree with JSON poses
-    lines = [ln for ln in (out / "colmap" / "images.txt").read_text().splitlines() if ln and not ln.startswith("#")]
-    assert len(lines) == 8 and lines[0].split()[-1] == "im0.png"
-    # depth PNGs: 16-bit with the scale in depth.json reproduce the scene's depth
     scene = Scene.load(out / "scene.npz")
+    assert rec.num_images() == 4 and rec.num_points3D() == int((scene.mask & (scene.depth > 0)).sum()) > 0
+    worst = 0.0
+    for p3 in rec.points3D.values():
+        el = p3.track.elements[0]
+        image = rec.images[el.image_id]
+        xy = image.points2D[el.point2D_idx].xy
+        world_to_cam = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
+        cam = rec.cameras[image.camera_id]
+        xyz_cam = np.asarray(world_to_cam * p3.xyz)
+        proj = cam.img_from_cam(xyz_cam)
+        assert proj is not None, "a COLMAP point behind its camera"
+        # The points are float32: allow their rounding, magnified by focal / depth.
+        tol = 1e-2 + 1e-6 * cam.focal_length_x * np.linalg.norm(p3.xyz) / xyz_cam[2]
+        worst = max(worst, float(np.abs(np.asarray(proj).reshape(-1)[:2] - np.asarray(xy)).max() / tol))
+    assert worst < 1
+    # COLMAP text files parse and agree with JSON poses
+    from mono3r.io.colmap import read_images_txt
+
+    imgs = read_images_txt(out / "colmap" / "images.txt")
+    assert [im["name"] for im in imgs] == [f"im{k}.png" for k in range(4)]
+    for im, c in zip(imgs, cams):
+        assert np.allclose(im["cam2world"], np.array(c["cam2world"]), atol=1e-6)
+    # depth PNGs: 16-bit with the scale in depth.json reproduce the scene's depth
     meta = json.loads((out / "depth" / "depth.json").read_text())
     png = np.asarray(PIL.Image.open(out / "depth" / "im0_depth.png")).astype(np.float64)
     depth = png * meta["scale"]["im0_depth.png"]

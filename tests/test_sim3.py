@@ -95,3 +95,18 @@ def test_matches_public_references():
     s, R, t = umeyama(x, y)
     ref = e["pi3_umeyama"]
     assert abs(s.item() - ref["c"]) < 1e-9 and np.abs(t.numpy() - np.array(ref["t"])).max() < 1e-9
+
+
+def test_moments_solve_matches_roma_registration():
+    """The split solve (our moments, roma's Procrustes) equals roma's own weighted registration."""
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(4, 50, 3, generator=g, dtype=torch.float64)
+    y = 2.5 * x @ roma.random_rotmat(4, dtype=torch.float64).transpose(1, 2) + 0.1 * torch.randn(
+        4, 50, 3, generator=g, dtype=torch.float64
+    )
+    w = torch.rand(4, 50, generator=g, dtype=torch.float64)
+    R, t, s = roma.rigid_points_registration(x, y, weights=w, compute_scaling=True)
+    ours = umeyama(x, y, w)
+    torch.testing.assert_close(ours.R, R)
+    torch.testing.assert_close(ours.t, t)
+    torch.testing.assert_close(ours.s, s)

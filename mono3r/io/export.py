@@ -15,9 +15,11 @@ from .colmap import w2c_quaternion
 from .scene import Scene
 
 
-def _points(scene: Scene, max_points: int | None = None, seed: int = 0):
-    """Masked world points ``(N, 3)``, colours ``(N, 3)`` uint8, and their (view, row, col)."""
-    v, r, c = np.nonzero(scene.mask)
+def _points(scene: Scene, max_points: int | None = None, seed: int = 0, in_front: bool = False):
+    """Masked world points ``(N, 3)``, colours ``(N, 3)`` uint8, and their (view, row, col);
+    with ``in_front`` only those with positive depth in the camera that observed them."""
+    keep = scene.mask & (scene.depth > 0) if in_front else scene.mask
+    v, r, c = np.nonzero(keep)
     if max_points is not None and len(v) > max_points:
         keep = np.sort(np.random.default_rng(seed).choice(len(v), max_points, replace=False))
         v, r, c = v[keep], r[keep], c[keep]
@@ -101,11 +103,12 @@ def write_viewer(scene: Scene, path, max_points: int = 200_000) -> Path:
 
 def write_colmap(scene: Scene, folder, max_points: int = 200_000, binary: bool = True, text: bool = True) -> Path:
     """A COLMAP sparse model: one PINHOLE camera per view, poses, and 3D points with a
-    one-observation track each (the pixel they came from). Pixel centres at +0.5, as COLMAP."""
+    one-observation track each (the pixel they came from; points behind that camera, which
+    COLMAP cannot project, are left out). Pixel centres at +0.5, as COLMAP."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     h, w = scene.hw
-    xyz, rgb, (v, r, c) = _points(scene, max_points)
+    xyz, rgb, (v, r, c) = _points(scene, max_points, in_front=True)
     order = np.argsort(v, kind="stable")
     xyz, rgb, v, r, c = xyz[order], rgb[order], v[order], r[order], c[order]
     cams = [

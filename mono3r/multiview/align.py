@@ -8,15 +8,12 @@ focal ``f_v`` (square pixels, principal point fixed, by default the image centre
     sum_e sum_{v in e} sum_p  w_e,v(p) * || X_v(p) - T_e^-1(P_e,v(p)) ||,     w = log(conf)
 
 with ``X_v(p) = R_v (d_v(p) K_v^-1 [p; 1]) + t_v`` (OpenCV axes, pixel centres at +0.5), and
-the scale gauge fixed by the pair scales' geometric mean = 1, as in DUSt3R. Each step fits in
-the pair's frame with per-pair weights ``1 / s_e^2`` held from the previous fit: in that form
-no step can lower the cost by shrinking the scene (which a world-frame squared fit with
-free scales would), so renormalising the gauge never undoes progress.
+the scale gauge fixed by the pair scales' geometric mean = 1, as in DUSt3R.
 
 Solver. Instead of hundreds of Adam steps over all unknowns, each block has a closed form:
-1. every ``T_e``: a weighted Umeyama fit of the world points to the pair's points (batched
-   over pairs; on a 2x2-subsampled pixel grid except in the last ``full_res_iters`` iterations,
-   which use every pixel);
+1. every ``T_e``: a weighted Umeyama fit of the world points to the pair's points, all pairs
+   at once. Fitting in the pair's frame weighs pair ``e`` by ``s_e^2`` relative to world
+   units, a constant per pair, which leaves each pair's optimum unchanged;
 2. every image's target ``Y_v``: the weighted mean of ``T_e^-1(P_e,v)``, the exact minimiser
    over a free ``X_v``;
 3. every camera: a weighted rigid Procrustes fit of ``d * ray`` to ``Y_v`` gives ``(R_v, t_v)``;
@@ -25,6 +22,11 @@ Solver. Instead of hundreds of Adam steps over all unknowns, each block has a cl
 4. the world is rescaled so the pair scales have geometric mean 1 (a pure gauge choice).
 With ``robust`` (default), the non-squared distance of DUSt3R's objective is handled by
 iteratively re-weighted least squares (weights ``w / max(r, eps)``).
+
+Layout. The pair points are regrouped per view, coordinates first (``(S, 4, N)``: x, y, z, 1
+for the ``S`` pair slots a view appears in), so the per-pixel work is contiguous passes and
+the sums over pixels (Umeyama's moments, the weighted means of step 2) are matrix products.
+
 Initialisation: from the most confident pair (score: product of mean confidences), views are
 attached in maximum-spanning-tree (Prim) order; each new view is placed by *every* pair that
 links it to views already placed, and the medoid of those placements is kept, so a single
@@ -40,7 +42,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..geometry.pointmaps import rotate
-from ..geometry.sim3 import umeyama
+from ..geometry.sim3 import Moments, sim3_from_moments, umeyama
 
 
 @dataclass
@@ -120,53 +122,53 @@ def _max_spanning_tree(n: int, score: dict[tuple[int, int], float]) -> list[tupl
     return tree
 
 
-def _rigid(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor):
-    s, R, t = umeyama(src, dst, w, with_scale=False)
-    return R, t
+@dataclass
+class _ViewSlots:
+    """One view's share of the pair predictions: the ``S`` slots (edge, half) it appears in.
+
+    ``edge (S,)``; ``pa (S, 4, N)`` rows x, y, z (pair frame, minus the edge's centre) and 1;
+    ``weight (S, N)`` log-confidence (0 below ``min_conf``). Coordinates-first rows make every
+    per-pixel step a contiguous pass and every sum over pixels a matrix product.
+    """
+
+    edge: torch.Tensor
+    pa: torch.Tensor
+    weight: torch.Tensor
 
 
-class _Problem:
-    """Flattened, batched view of the pair predictions (memory: the pairs once, plus targets)."""
+def _confidence_weight(conf: torch.Tensor, min_conf: float) -> torch.Tensor:
+    conf = conf.float()
+    return torch.where(conf >= min_conf, conf.clamp_min(1).log(), torch.zeros_like(conf))
 
-    def __init__(self, pairs: PairPredictions, n_views: int, min_conf: float):
-        e = pairs.edges.shape[0]
-        self.h, self.w = pairs.pts1.shape[1:3]
-        n = self.h * self.w
-        self.edges = pairs.edges.long()
-        self.n_views = n_views
-        self.pts = torch.cat([pairs.pts1.reshape(e, n, 3), pairs.pts2.reshape(e, n, 3)], dim=1).float()
-        conf = torch.cat([pairs.conf1.reshape(e, n), pairs.conf2.reshape(e, n)], dim=1).float()
-        self.weight = torch.where(conf >= min_conf, conf.clamp_min(1).log(), torch.zeros_like(conf))
-        self.conf_max = torch.ones(n_views, n)
-        for e, (a, b) in enumerate(self.edges.tolist()):
-            self.conf_max[a] = torch.maximum(self.conf_max[a], conf[e, :n])
-            self.conf_max[b] = torch.maximum(self.conf_max[b], conf[e, n:])
 
-    def gather_world(self, X: torch.Tensor, index: torch.Tensor | None = None, edges: slice = slice(None)):
-        """``X (V, N, 3)`` -> world points of the chosen edges ``(e, 2N, 3)`` (or at ``index`` of ``2N``)."""
-        ed = self.edges[edges]
-        if index is None:
-            return torch.cat([X[ed[:, 0]], X[ed[:, 1]]], dim=1)
-        n = self.h * self.w
-        first = index[index < n]
-        second = index[index >= n] - n
-        return torch.cat([X[ed[:, 0]][:, first], X[ed[:, 1]][:, second]], dim=1)
+def _view_slots(pairs: PairPredictions, n_views: int, min_conf: float, centre: torch.Tensor) -> list[_ViewSlots]:
+    n = pairs.pts1.shape[1] * pairs.pts1.shape[2]
+    slots = []
+    for v in range(n_views):
+        first = (pairs.edges[:, 0] == v).nonzero().flatten()
+        second = (pairs.edges[:, 1] == v).nonzero().flatten()
+        edge = torch.cat([first, second])
+        pa = torch.empty(len(edge), 4, n)
+        pa[: len(first), :3] = pairs.pts1[first].reshape(-1, n, 3).transpose(1, 2)
+        pa[len(first) :, :3] = pairs.pts2[second].reshape(-1, n, 3).transpose(1, 2)
+        pa[:, :3] -= centre[edge][:, :, None]
+        pa[:, 3] = 1
+        conf = torch.cat([pairs.conf1[first].reshape(-1, n), pairs.conf2[second].reshape(-1, n)])
+        slots.append(_ViewSlots(edge, pa, _confidence_weight(conf, min_conf)))
+    return slots
 
-    def subsample_index(self, step: int = 2) -> torch.Tensor:
-        """Indices into ``2N`` of a ``step x step`` sub-grid of both views' pixels."""
-        grid = torch.arange(self.h * self.w).reshape(self.h, self.w)[::step, ::step].flatten()
-        return torch.cat([grid, grid + self.h * self.w])
 
-    def accumulate(
-        self, acc: torch.Tensor, wacc: torch.Tensor, values: torch.Tensor, weights: torch.Tensor, edges: slice
-    ) -> None:
-        """Add the weighted per-edge values ``(e, 2N, 3)`` into per-view sums ``(V, N, 3)`` / ``(V, N)``."""
-        n = self.h * self.w
-        ed = self.edges[edges]
-        for k in range(2):
-            sl = slice(k * n, (k + 1) * n)
-            acc.index_add_(0, ed[:, k], weights[:, sl, None] * values[:, sl])
-            wacc.index_add_(0, ed[:, k], weights[:, sl])
+def _edge_sims(moments: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-edge Sim(3) ``(s (E,), R (E, 3, 3), t (E, 3))`` from raw weighted sums ``(E, 4, 5)``:
+    ``[sum w p x^T, sum w p, .]`` over ``[sum w x^T, sum w, sum w |x|^2]`` (``p`` pair points,
+    ``x`` world points). Centred in float64: the sums are float32 matrix products."""
+    m = moments.double()
+    wsum = m[:, 3, 3].clamp_min(1e-300)
+    mx, my = m[:, 3, :3] / wsum[:, None], m[:, :3, 3] / wsum[:, None]
+    cov = m[:, :3, :3] / wsum[:, None, None] - my[:, :, None] * mx[:, None, :]
+    var_x = m[:, 3, 4] / wsum - mx.square().sum(1)
+    sim = sim3_from_moments(Moments(m[:, 3, 3], mx, my, cov, var_x))
+    return sim.s.float(), sim.R.float(), sim.t.float()
 
 
 def global_align(
@@ -179,31 +181,37 @@ def global_align(
     principal_points: torch.Tensor | None = None,
     robust: bool = True,
     camera_rounds: int = 30,
-    full_res_iters: int = 10,
-    edge_chunk: int = 16,
     progress: bool = False,
 ) -> AlignResult:
     """Align ``pairs`` into one world. ``known_focals (V,)`` px and ``known_cam2world (V, 4, 4)``
     are kept fixed; ``principal_points (V, 2)`` px (default: the image centre)."""
     t_start = time.perf_counter()
     n_views = n_views or pairs.num_views
-    prob = _Problem(pairs, n_views, min_conf)
-    h, w, n = prob.h, prob.w, prob.h * prob.w
-    dev, dt = prob.pts.device, prob.pts.dtype
+    edges = pairs.edges.long()
+    h, w = pairs.pts1.shape[1:3]
+    n = h * w
+    dev, dt = pairs.pts1.device, torch.float32
+    missing = set(range(n_views)) - set(edges.flatten().tolist())
+    if missing:
+        raise ValueError(f"views {sorted(missing)} appear in no pair: the pair graph must connect all images")
     pp = (
         principal_points.to(dt)
         if principal_points is not None
         else torch.tensor([[w / 2, h / 2]], dtype=dt).expand(n_views, 2)
     )
     a, b = (t.reshape(n_views, n) for t in _pixel_offsets(h, w, pp, dt, dev))
-    missing = set(range(n_views)) - set(prob.edges.flatten().tolist())
-    if missing:
-        raise ValueError(f"views {sorted(missing)} appear in no pair: the pair graph must connect all images")
+
+    def points(e: int, half: int) -> torch.Tensor:
+        return (pairs.pts1 if half == 0 else pairs.pts2)[e].reshape(n, 3).float()
+
+    def weight(e: int, half: int) -> torch.Tensor:
+        return _confidence_weight((pairs.conf1 if half == 0 else pairs.conf2)[e].reshape(n), min_conf)
 
     # ---- initialisation: maximum spanning tree -----------------------------------------
     mean_conf = torch.stack([pairs.conf1.flatten(1).mean(1), pairs.conf2.flatten(1).mean(1)], 1).prod(1)
     best: dict[tuple[int, int], tuple[float, int]] = {}
-    for e, (i, j) in enumerate(prob.edges.tolist()):
+    edge_list = edges.tolist()
+    for e, (i, j) in enumerate(edge_list):
         key = (min(i, j), max(i, j))
         if key not in best or mean_conf[e] > best[key][0]:
             best[key] = (float(mean_conf[e]), e)
@@ -212,10 +220,9 @@ def global_align(
         raise ValueError("the pair graph is not connected: global alignment needs every image linked")
     X = torch.zeros(n_views, n, 3, dtype=dt, device=dev)
     root_e = max(best.values(), key=lambda v: v[0])[1]
-    i0, j0 = prob.edges[root_e].tolist()
-    X[i0], X[j0] = prob.pts[root_e, :n], prob.pts[root_e, n:]
+    i0, j0 = edge_list[root_e]
+    X[i0], X[j0] = points(root_e, 0), points(root_e, 1)
     known = {i0, j0}
-    edge_list = prob.edges.tolist()
     while len(known) < n_views:
         # Prim: the unplaced view with the most confident pair to a placed one.
         links = [(float(mean_conf[e]), e) for e, (i, j) in enumerate(edge_list) if (i in known) != (j in known)]
@@ -225,11 +232,10 @@ def global_align(
         for e, (i, j) in enumerate(edge_list):
             if new not in (i, j) or ((i if j == new else j) not in known):
                 continue
-            old_slot, new_slot = (slice(0, n), slice(n, 2 * n)) if j == new else (slice(n, 2 * n), slice(0, n))
-            old = i if j == new else j
-            sim = umeyama(prob.pts[e, old_slot], X[old], prob.weight[e, old_slot])
-            candidates.append(sim.apply(prob.pts[e, new_slot]))
-            cand_w.append(prob.weight[e, new_slot])
+            old_half, old = (0, i) if j == new else (1, j)
+            sim = umeyama(points(e, old_half), X[old], weight(e, old_half))
+            candidates.append(sim.apply(points(e, 1 - old_half)))
+            cand_w.append(weight(e, 1 - old_half))
         if len(candidates) > 2:
             cands = torch.stack(candidates)
             wsum = torch.stack(cand_w).mean(0)
@@ -243,10 +249,10 @@ def global_align(
     pts_cam = torch.zeros(n_views, n, 3, dtype=dt, device=dev)
     wcam = torch.zeros(n_views, n, dtype=dt, device=dev)
     best_score = torch.full((n_views,), -1.0)
-    for e, (i, _) in enumerate(prob.edges.tolist()):
+    for e, (i, _) in enumerate(edge_list):
         if mean_conf[e] > best_score[i]:
             best_score[i] = mean_conf[e]
-            pts_cam[i], wcam[i] = prob.pts[e, :n], prob.weight[e, :n]
+            pts_cam[i], wcam[i] = points(e, 0), weight(e, 0)
     # Focal lengths outside ~3..157 degrees of field of view are not cameras; bound them.
     focal_range = (0.1 * max(h, w), 20.0 * max(h, w))
     if known_focals is not None:
@@ -265,69 +271,102 @@ def global_align(
         X = to_known.apply(X[None].expand(1, -1, -1, -1).reshape(1, -1, 3)).reshape(X.shape)
         R, t = known_cam2world[:, :3, :3].to(dt), known_cam2world[:, :3, 3].to(dt)
     depth = rotate(X - t[:, None], R.transpose(1, 2))[..., 2]
+    del X, pts_cam, wcam
+
+    # ---- block-coordinate iterations, coordinates-first (V, 3, N) from here on ------------
+    ones = torch.ones(n_views, n, dtype=dt, device=dev)
+    basis = torch.stack([a, b, ones], dim=1)  # camera ray * focal, up to the focal: (V, 3, N)
+    rho2 = a * a + b * b
 
     def world(depth, focal, R, t):
-        cam = torch.stack([depth * a / focal[:, None], depth * b / focal[:, None], depth], dim=-1)
-        return rotate(cam, R) + t[:, None]
+        scale = torch.stack([1 / focal, 1 / focal, torch.ones_like(focal)], 1)[:, :, None]
+        return torch.baddbmm(t[:, :, None], R, basis * (depth[:, None] * scale))
 
+    centre = (pairs.pts1.float().mean((1, 2)) + pairs.pts2.float().mean((1, 2))) / 2
+    slots = _view_slots(pairs, n_views, min_conf, centre)
+    total_weight = sum(float(sl.weight.sum()) for sl in slots)
+    n_edges = edges.shape[0]
+    # Per slot: pa * weight (* IRLS weights): the accumulation's input and the next fit's.
+    weighted = [sl.pa * sl.weight[:, None] for sl in slots]
+    resid = [torch.empty_like(sl.weight) for sl in slots]
     history = []
-    irls = torch.ones_like(prob.weight)
-    resid = torch.empty_like(prob.weight)
-    sub = prob.subsample_index()
     X = world(depth, focal, R, t)
-    n_edges = prob.edges.shape[0]
-    edge_w = torch.ones(n_edges, 1, dtype=dt, device=dev)
-    # Pairs are processed in chunks so temporaries scale with the chunk, not with the graph.
-    chunks = [slice(k, min(k + edge_chunk, n_edges)) for k in range(0, n_edges, edge_chunk)]
     bar = tqdm(total=iters, desc="global alignment", disable=not progress, unit="it")
     for it in range(iters + 1):
-        # 1. pair Sim(3)s, world -> pair frame (closed form, batched). The 1/s_e^2 weights (from
-        # the previous fit, held fixed) turn pair-frame residuals into world units. The last fits
-        # use every pixel (the exact block optimum), earlier ones a 2x2 sub-grid.
-        full = it >= iters - full_res_iters
-        sims = []
-        for sl in chunks:
-            wgt = prob.weight[sl] * irls[sl] * edge_w[sl]
-            if full:
-                sim = umeyama(prob.gather_world(X, edges=sl), prob.pts[sl], wgt)
-            else:
-                sim = umeyama(prob.gather_world(X, sub, edges=sl), prob.pts[sl][:, sub], wgt[:, sub])
-            sims.append(sim)
-            resid[sl] = (sim.inverse_apply(prob.pts[sl]) - prob.gather_world(X, edges=sl)).norm(dim=-1)
-        scales = torch.cat([sim.s for sim in sims])
-        edge_w = scales[:, None].square().reciprocal()
-        loss = float((prob.weight * resid).sum() / prob.weight.sum().clamp_min(1e-12))
+        # 1. pair Sim(3)s, world -> pair frame (closed form, every pair at once): weighted sums
+        # as matrix products over pixels, world shifted by its centroid for float32 accuracy.
+        c = X.mean((0, 2))
+        xa = torch.cat([X - c[:, None], ones[:, None], (X - c[:, None]).square().sum(1, keepdim=True)], 1)
+        moments = torch.zeros(n_edges, 4, 5, dtype=dt, device=dev)
+        for v, sl in enumerate(slots):
+            k = len(sl.edge)
+            moments.index_add_(0, sl.edge, (weighted[v].view(4 * k, n) @ xa[v].T).view(k, 4, 5))
+        scales, Re, te = _edge_sims(moments)
+        # Residuals in world units: |p - (s R x + t)| / s.
+        G = torch.cat([scales[:, None, None] * Re, te[:, :, None]], 2)
+        loss_sum = 0.0
+        for v, sl in enumerate(slots):
+            k = len(sl.edge)
+            q = (G[sl.edge].view(3 * k, 4) @ xa[v, :4]).view(k, 3, n)
+            torch.sub(sl.pa[:, :3], q, out=q)
+            # The norm over the (strided) coordinate rows as three contiguous passes: ~50x
+            # faster than vector_norm(dim=1) here.
+            r = torch.mul(q[:, 0], q[:, 0], out=resid[v])
+            r.addcmul_(q[:, 1], q[:, 1]).addcmul_(q[:, 2], q[:, 2]).sqrt_()
+            r /= scales[sl.edge][:, None]
+            loss_sum += float(torch.dot(sl.weight.flatten(), resid[v].flatten()))
+        loss = loss_sum / max(total_weight, 1e-12)
         history.append({"iter": it, "loss": loss, "time": time.perf_counter() - t_start})
         if it == iters:
             break
-        if robust:
-            eps = 1e-2 * loss + 1e-12
-            irls = 1.0 / resid.clamp_min(eps)
-            irls = irls * (prob.weight.sum() / (prob.weight * irls).sum().clamp_min(1e-12))
-        # 2. per-view targets: weighted means of the pair predictions in world units
-        acc = X.new_zeros(n_views, n, 3)
-        W = X.new_zeros(n_views, n)
-        for sl, sim in zip(chunks, sims):
-            prob.accumulate(acc, W, sim.inverse_apply(prob.pts[sl]), prob.weight[sl] * irls[sl], sl)
-        Y = acc / W.clamp_min(1e-12)[..., None]
+        # 2. per-view targets: weighted means of the pair predictions in world units,
+        # Y_v = sum_slots w T_e^-1(p) / sum_slots w, one matrix product per view. With
+        # ``robust``, IRLS weights w / max(r, eps) turn the squared fit into DUSt3R's distance.
+        eps = 1e-2 * loss + 1e-12
+        Rinv = Re.transpose(1, 2) / scales[:, None, None]
+        C = torch.zeros(n_edges, 4, 4, dtype=dt, device=dev)
+        C[:, :3, :3] = Rinv
+        C[:, :3, 3] = -rotate(te[:, None], Rinv)[:, 0]
+        C[:, 3, 3] = 1
+        Y = torch.empty(n_views, 3, n, dtype=dt, device=dev)
+        W = torch.empty(n_views, n, dtype=dt, device=dev)
+        for v, sl in enumerate(slots):
+            k = len(sl.edge)
+            wv = sl.weight / resid[v].clamp_min(eps) if robust else sl.weight
+            torch.mul(sl.pa, wv[:, None], out=weighted[v])
+            acc = C[sl.edge].permute(1, 0, 2).reshape(4, 4 * k) @ weighted[v].view(4 * k, n)
+            W[v] = acc[3]
+            Y[v] = acc[:3] / acc[3].clamp_min(1e-12) + c[:, None]
         # 3. cameras: pose by Procrustes, then depth & focal in the camera frame (a few rounds:
         # these blocks are coupled and cost V*N, not E*N)
+        WY = Y * W[:, None]
+        sw = W.sum(1).clamp_min(1e-12)
+        mean_y = WY.sum(2) / sw[:, None]
+        Yh = torch.cat([Y, ones[:, None]], 1)
         for _ in range(camera_rounds):
             if known_cam2world is None:
-                cam = torch.stack([depth * a / focal[:, None], depth * b / focal[:, None], depth], dim=-1)
-                R, t = _rigid(cam, Y, W)
-            Z = rotate(Y - t[:, None], R.transpose(1, 2))
+                # Fit Y ~ R cam + t, cam = depth * (a / f, b / f, 1): sums over pixels as bmm.
+                db = basis * depth[:, None]
+                g3 = torch.stack([1 / focal, 1 / focal, torch.ones_like(focal)], 1)
+                cross = torch.bmm(WY, db.transpose(1, 2)) * g3[:, None, :]
+                mean_cam = torch.bmm(db, W[:, :, None])[..., 0] * g3 / sw[:, None]
+                cov = cross / sw[:, None, None] - mean_y[:, :, None] * mean_cam[:, None, :]
+                cam = sim3_from_moments(Moments(sw, mean_cam, mean_y, cov, torch.ones_like(sw)), with_scale=False)
+                R, t = cam.R, cam.t
+            Rt = R.transpose(1, 2)
+            Z = torch.bmm(torch.cat([Rt, -rotate(t[:, None], Rt).transpose(1, 2)], 2), Yh)  # camera frame
             g = (1.0 / focal)[:, None]
-            new_depth = (g * (a * Z[..., 0] + b * Z[..., 1]) + Z[..., 2]) / (g * g * (a * a + b * b) + 1)
+            q = a * Z[:, 0] + b * Z[:, 1]
+            new_depth = (g * q + Z[:, 2]) / (g * g * rho2 + 1)
             depth = torch.where(W > 0, new_depth, depth)
             if known_focals is None:
-                num = (W * depth * depth * (a * a + b * b)).sum(1)
-                den = (W * depth * (a * Z[..., 0] + b * Z[..., 1])).sum(1)
+                num = (W * depth * depth * rho2).sum(1)
+                den = (W * depth * q).sum(1)
                 focal = torch.where(den > 0, num / den.clamp_min(1e-12), focal).clamp(*focal_range)
         # 4. scale gauge (the objective does not depend on it)
         if known_cam2world is None:
-            c = torch.exp(scales.log().mean())
-            depth, t = depth * c, t * c
+            s = torch.exp(scales.log().mean())
+            depth, t = depth * s, t * s
         X = world(depth, focal, R, t)
         bar.update(1)
         bar.set_postfix(loss=f"{loss:.5f}")
@@ -343,8 +382,17 @@ def global_align(
         cam2world=c2w,
         K=K,
         depth=depth.reshape(n_views, h, w),
-        pts3d=X.reshape(n_views, h, w, 3),
-        conf=prob.conf_max.reshape(n_views, h, w),
+        pts3d=X.transpose(1, 2).reshape(n_views, h, w, 3),
+        conf=_max_confidence(pairs, n_views).reshape(n_views, h, w),
         edge_scale=scales,
         history=history,
     )
+
+
+def _max_confidence(pairs: PairPredictions, n_views: int) -> torch.Tensor:
+    """``(V, N)`` per pixel, the highest confidence any pair gave it (>= 1)."""
+    out = torch.ones(n_views, pairs.conf1[0].numel())
+    for e, (i, j) in enumerate(pairs.edges.tolist()):
+        out[i] = torch.maximum(out[i], pairs.conf1[e].flatten().float())
+        out[j] = torch.maximum(out[j], pairs.conf2[e].flatten().float())
+    return out
