@@ -25,19 +25,47 @@ def save_mono3r(model: Mono3R, path) -> Path:
     return save_ours(path, model, "mono3r", config)
 
 
+PARTS = ("pairwise", "monocular", "refiner")
+
+
+def _configs(path, config: dict):
+    try:
+        pcfg = config_from_kwargs(path, config["pairwise"])
+        mono = config["monocular"]
+        cls = MoGeV1 if mono["version"] == 1 else MoGeV2
+        rcfg = RefinerConfig(**config["refiner"])
+        return pcfg, (cls, mono["model_config"]), rcfg
+    except (KeyError, TypeError) as e:
+        raise CheckpointError(path, f"malformed Mono3R config: {e}") from None
+
+
+def load_mono3r_part(path, part: str) -> PairwiseNet | MoGeV1 | MoGeV2 | Refiner:
+    """One branch of a Mono3R checkpoint (``part`` in :data:`PARTS`), reading only its tensors."""
+    if part not in PARTS:
+        raise ValueError(f"part {part!r}: expected one of {PARTS}")
+    kind, config, state = read_ours(path, prefix=part + ".")
+    if kind != "mono3r":
+        raise CheckpointError(path, f"this file holds a {kind!r} model, not Mono3R")
+    pcfg, (mono_cls, mono_cfg), rcfg = _configs(path, config)
+    with torch.device("meta"):
+        module = {
+            "pairwise": lambda: PairwiseNet(pcfg),
+            "monocular": lambda: mono_cls(**mono_cfg),
+            "refiner": lambda: Refiner(rcfg),
+        }[part]()
+    load_strict(path, module, state)
+    if part == "monocular":
+        module.requires_grad_(False)
+    return module.eval()
+
+
 def load_mono3r(path) -> Mono3R:
     kind, config, state = read_ours(path)
     if kind != "mono3r":
         raise CheckpointError(path, f"this file holds a {kind!r} model, not Mono3R")
-    try:
-        pcfg = config_from_kwargs(path, config["pairwise"])
-        mono = config["monocular"]
-        rcfg = RefinerConfig(**config["refiner"])
-    except (KeyError, TypeError) as e:
-        raise CheckpointError(path, f"malformed Mono3R config: {e}") from None
+    pcfg, (mono_cls, mono_cfg), rcfg = _configs(path, config)
     with torch.device("meta"):
-        cls = MoGeV1 if mono["version"] == 1 else MoGeV2
-        model = Mono3R(PairwiseNet(pcfg), cls(**mono["model_config"]), Refiner(rcfg))
+        model = Mono3R(PairwiseNet(pcfg), mono_cls(**mono_cfg), Refiner(rcfg))
     load_strict(path, model, state)
     model.monocular.requires_grad_(False)
     return model.eval()

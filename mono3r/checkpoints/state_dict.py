@@ -15,6 +15,7 @@ from torch import nn
 from .errors import CheckpointError
 
 OUR_FORMAT_KEY = "mono3r"
+_NO_TENSORS = "\0"  # a prefix no tensor name has: read_safetensors returns the header only
 
 
 def alias_groups(model: nn.Module) -> dict[str, str]:
@@ -79,8 +80,9 @@ def load_strict(path, model: nn.Module, state: dict[str, torch.Tensor]) -> nn.Mo
     return model
 
 
-def read_safetensors(path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    """Tensors and header metadata of a ``.safetensors`` file."""
+def read_safetensors(path, prefix: str | None = None) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """Tensors and header metadata of a ``.safetensors`` file; with ``prefix``, only the tensors
+    whose names start with it (read selectively, the rest never leaves the disk), prefix removed."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(path, "no such file")
@@ -89,6 +91,9 @@ def read_safetensors(path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
 
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
+            if prefix is not None:
+                keys = [k for k in f.keys() if k.startswith(prefix)]
+                return {k[len(prefix) :]: f.get_tensor(k) for k in keys}, meta
         return load_file(str(path)), meta
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(path, f"not a readable safetensors file (truncated or corrupt?): {e}") from None
@@ -121,8 +126,16 @@ def save_ours(path, model: nn.Module, kind: str, config: dict) -> Path:
     return atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=meta))
 
 
-def read_ours(path) -> tuple[str, dict, dict[str, torch.Tensor]]:
-    tensors, meta = read_safetensors(path)
+def ours_kind(path) -> str:
+    """The model kind (``pairwise``, ``monocular``, ``mono3r``) of a file in our format, read
+    from its header alone (no tensor is loaded)."""
+    kind, _, _ = read_ours(path, prefix=_NO_TENSORS)
+    return kind
+
+
+def read_ours(path, prefix: str | None = None) -> tuple[str, dict, dict[str, torch.Tensor]]:
+    """``(kind, config, tensors)`` of our format; ``prefix`` as in :func:`read_safetensors`."""
+    tensors, meta = read_safetensors(path, prefix)
     if OUR_FORMAT_KEY not in meta:
         raise CheckpointError(path, "safetensors file without mono3r metadata (not our format)")
     try:

@@ -90,13 +90,13 @@ class Mono3R(nn.Module):
             raise ValueError("Mono3R needs a DPT-head pairwise network (the linear head has no feature map F_i)")
         self.pairwise = pairwise
         self.monocular = monocular.eval().requires_grad_(False)
-        mono_dim = self._mono_feature_dim(monocular)
+        mono_dim = self.mono_feature_dim(monocular)
         self.refiner = refiner or Refiner(RefinerConfig(pair_dim=pairwise.cfg.dpt_last_dim, mono_dim=mono_dim))
         if self.refiner.cfg.pair_dim != pairwise.cfg.dpt_last_dim or self.refiner.cfg.mono_dim != mono_dim:
             raise ValueError("refiner widths do not match the branches' feature widths")
 
     @staticmethod
-    def _mono_feature_dim(m) -> int:
+    def mono_feature_dim(m) -> int:
         """Channels of the monocular feature tap (v1: last upsampling stage; v2: neck level 3)."""
         if m.version == 1:
             return m.head.upsample_blocks[-1][0][1].out_channels
@@ -109,7 +109,7 @@ class Mono3R(nn.Module):
         from ..checkpoints import load_monocular, load_pairwise
 
         p, m = load_pairwise(pairwise), load_monocular(monocular)
-        ref = Refiner(RefinerConfig(pair_dim=p.cfg.dpt_last_dim, mono_dim=cls._mono_feature_dim(m), **refiner_kwargs))
+        ref = Refiner(RefinerConfig(pair_dim=p.cfg.dpt_last_dim, mono_dim=cls.mono_feature_dim(m), **refiner_kwargs))
         return cls(p, m, ref).to(device)
 
     def save(self, path):
@@ -157,60 +157,15 @@ class Mono3R(nn.Module):
         return [q for q in self.parameters() if q.requires_grad]
 
     # -------------------------------------------------------------- per image
-    @torch.no_grad()
     def monocular_prediction(self, image: torch.Tensor) -> MonoPrediction:
-        """``image (B, 3, H, W)`` in ``[-1, 1]``."""
-        h, w = image.shape[-2:]
-        out = self.monocular((image.float() + 1) / 2, mono_num_tokens(h, w))
-        valid = out.valid
-        points = torch.where(valid[..., None], out.points.float(), torch.zeros_like(out.points.float()))
-        feature = feature_to_image(out.feature.float(), (h, w), valid)
-        # Channels-last, as the refiner reads it (made once per image, not once per pair).
-        return MonoPrediction(points, valid, feature.contiguous(memory_format=torch.channels_last))
+        return monocular_prediction(self.monocular, image)
 
     def encode_images(self, image: torch.Tensor, true_shape: torch.Tensor | None = None) -> ImageCache:
         return ImageCache(image, self.pairwise.encode(image, true_shape), self.monocular_prediction(image))
 
     # -------------------------------------------------------------- per pair
     def forward_pair(self, c1: ImageCache, c2: ImageCache, iters: int | None = None) -> Mono3ROutput:
-        out = self.pairwise.decode(c1.encoding, c2.encoding)
-        p1, p2 = out.pts1, out.pts2
-        b = p1.shape[0]
-        sims, aligned = [], []
-        for pts, conf, c in ((p1, out.conf1, c1), (p2, out.conf2, c2)):
-            wgt = conf.detach() * c.mono.valid.to(conf.dtype)
-            sim = umeyama(c.mono.points.reshape(b, -1, 3), pts.detach().reshape(b, -1, 3), wgt.reshape(b, -1))
-            m = sim.apply(c.mono.points)
-            aligned.append(torch.where(c.mono.valid[..., None], m, torch.zeros_like(m)))
-            sims.append(sim)
-        scale = Refiner.pair_scale(p1.detach(), p2.detach())
-        flags = torch.cat([torch.ones(b, dtype=torch.bool), torch.zeros(b, dtype=torch.bool)]).to(p1.device)
-        refined = self.refiner(
-            pts=torch.cat([p1, p2]),
-            mono=torch.cat(aligned),
-            mono_feat=torch.cat([c1.mono.feature, c2.mono.feature]),
-            pair_feat=torch.cat([out.feat1, out.feat2]),
-            conf=torch.cat([out.conf1, out.conf2]),
-            image=torch.cat([c1.image, c2.image]).to(p1.dtype),
-            is_ref_view=flags,
-            scale=torch.cat([scale, scale]),
-            iters=iters,
-        )
-        iterates = [(p1, p2)] + [(r[:b], r[b:]) for r in refined]
-        return Mono3ROutput(
-            pts1=iterates[-1][0],
-            pts2=iterates[-1][1],
-            conf1=out.conf1,
-            conf2=out.conf2,
-            iterates=iterates,
-            mono1=aligned[0],
-            mono2=aligned[1],
-            sim3_1=sims[0],
-            sim3_2=sims[1],
-            mask1=c1.mono.valid,
-            mask2=c2.mono.valid,
-            extra={"feat1": out.feat1, "feat2": out.feat2},
-        )
+        return decode_and_refine(self.pairwise, self.refiner, c1, c2, iters)
 
     def forward(
         self, img1: torch.Tensor, img2: torch.Tensor, true_shape1=None, true_shape2=None, iters: int | None = None
@@ -223,3 +178,61 @@ class Mono3R(nn.Module):
             b = img1.shape[0]
             return self.forward_pair(both[:b], both[b:], iters)
         return self.forward_pair(self.encode_images(img1, true_shape1), self.encode_images(img2, true_shape2), iters)
+
+
+# ------------------------------------------------------------------ the two steps as functions
+# (a multi-view run may hold one branch at a time: see mono3r.multiview.inference.StagedModel)
+@torch.no_grad()
+def monocular_prediction(monocular: MoGeV1 | MoGeV2, image: torch.Tensor) -> MonoPrediction:
+    """``image (B, 3, H, W)`` in ``[-1, 1]`` -> the monocular branch's result at image resolution."""
+    h, w = image.shape[-2:]
+    out = monocular((image.float() + 1) / 2, mono_num_tokens(h, w))
+    valid = out.valid
+    points = torch.where(valid[..., None], out.points.float(), torch.zeros_like(out.points.float()))
+    feature = feature_to_image(out.feature.float(), (h, w), valid)
+    # Channels-last, as the refiner reads it (made once per image, not once per pair).
+    return MonoPrediction(points, valid, feature.contiguous(memory_format=torch.channels_last))
+
+
+def decode_and_refine(
+    pairwise: PairwiseNet, refiner: Refiner, c1: ImageCache, c2: ImageCache, iters: int | None = None
+) -> Mono3ROutput:
+    """Per pair: decoder + DPT heads, Umeyama alignment of each view's monocular pointmap, refinement."""
+    out = pairwise.decode(c1.encoding, c2.encoding)
+    p1, p2 = out.pts1, out.pts2
+    b = p1.shape[0]
+    sims, aligned = [], []
+    for pts, conf, c in ((p1, out.conf1, c1), (p2, out.conf2, c2)):
+        wgt = conf.detach() * c.mono.valid.to(conf.dtype)
+        sim = umeyama(c.mono.points.reshape(b, -1, 3), pts.detach().reshape(b, -1, 3), wgt.reshape(b, -1))
+        m = sim.apply(c.mono.points)
+        aligned.append(torch.where(c.mono.valid[..., None], m, torch.zeros_like(m)))
+        sims.append(sim)
+    scale = Refiner.pair_scale(p1.detach(), p2.detach())
+    flags = torch.cat([torch.ones(b, dtype=torch.bool), torch.zeros(b, dtype=torch.bool)]).to(p1.device)
+    refined = refiner(
+        pts=torch.cat([p1, p2]),
+        mono=torch.cat(aligned),
+        mono_feat=torch.cat([c1.mono.feature, c2.mono.feature]),
+        pair_feat=torch.cat([out.feat1, out.feat2]),
+        conf=torch.cat([out.conf1, out.conf2]),
+        image=torch.cat([c1.image, c2.image]).to(p1.dtype),
+        is_ref_view=flags,
+        scale=torch.cat([scale, scale]),
+        iters=iters,
+    )
+    iterates = [(p1, p2)] + [(r[:b], r[b:]) for r in refined]
+    return Mono3ROutput(
+        pts1=iterates[-1][0],
+        pts2=iterates[-1][1],
+        conf1=out.conf1,
+        conf2=out.conf2,
+        iterates=iterates,
+        mono1=aligned[0],
+        mono2=aligned[1],
+        sim3_1=sims[0],
+        sim3_2=sims[1],
+        mask1=c1.mono.valid,
+        mask2=c2.mono.valid,
+        extra={"feat1": out.feat1, "feat2": out.feat2},
+    )

@@ -24,6 +24,7 @@ from torch import nn
 
 from .layers import DecoderBlock, DPTCore, EncoderBlock, grid_positions, layer_norm, rope_table
 from .layers.patch_embed import PatchEmbed
+from .memory import release_weights_
 
 INF = math.inf
 
@@ -268,6 +269,8 @@ class PairwiseNet(nn.Module):
     # ------------------------------------------------------------------ encoder
     def encode(self, img: torch.Tensor, true_shape: torch.Tensor | None = None) -> PairwiseEncoding:
         """Encode images ``(B, 3, H, W)`` in ``[-1, 1]``."""
+        if self.patch_embed.proj.weight.is_meta and not img.is_meta:
+            raise RuntimeError("this network's encoder weights were released (release_encoder_); it can only decode")
         b, _, h, w = img.shape
         img = img.to(self.patch_embed.proj.weight.dtype)
         if true_shape is None:
@@ -394,14 +397,22 @@ class PairwiseNet(nn.Module):
         """Images ``(B, 3, H, W)`` in ``[-1, 1]``; see the module docstring for conventions."""
         return self.decode(*self.encode_pair(img1, img2, true_shape1, true_shape2))
 
+    def encoder_modules(self) -> list[nn.Module]:
+        return [self.patch_embed, self.enc_blocks, self.enc_norm]
+
+    def release_encoder_(self) -> PairwiseNet:
+        """Free the encoder's weights (about half of the network) once every image is encoded;
+        :meth:`decode` still works, :meth:`encode` raises."""
+        for m in self.encoder_modules():
+            release_weights_(m)
+        return self
+
     def half_precision_(self, dtype: torch.dtype = torch.bfloat16, heads: bool = False) -> PairwiseNet:
         """Cast encoder and decoder weights to ``dtype`` in place; the heads stay float32 (as
         upstream runs them) unless ``heads``. Faster and half the memory of autocast, which
         re-casts float32 weights on every call. Outputs are always float32."""
         mods = [
-            self.patch_embed,
-            self.enc_blocks,
-            self.enc_norm,
+            *self.encoder_modules(),
             self.decoder_embed,
             self.dec_blocks,
             self.dec_blocks2,

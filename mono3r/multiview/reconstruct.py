@@ -9,28 +9,75 @@ import torch
 
 from ..io.images import View, load_images
 from ..io.scene import Scene
-from ..models import Mono3R, PairwiseNet
+from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
 from ..models.cpu_inference import optimize_for_cpu_inference_
 from .align import global_align
-from .inference import pair_bytes, run_pairs
+from .inference import StagedModel, pair_bytes, run_pairs
 from .pairs import make_pairs, max_images_for
 
 
 def load_model(checkpoint, mono=None) -> PairwiseNet | Mono3R:
     """A Mono3R checkpoint (ours), or a DUSt3R checkpoint (+ optional MoGe one: fresh refiner)."""
     from ..checkpoints import load_pairwise
-    from ..checkpoints.dust3r import detect_format
-    from ..checkpoints.state_dict import read_ours
 
-    if detect_format(checkpoint) == "ours":
-        kind, _, _ = read_ours(checkpoint)
-        if kind == "mono3r":
-            if mono is not None:
-                raise ValueError(f"{checkpoint} is a Mono3R checkpoint with its own monocular branch; drop --mono")
-            return Mono3R.load(checkpoint)
+    if _is_mono3r_file(checkpoint):
+        if mono is not None:
+            raise ValueError(f"{checkpoint} is a Mono3R checkpoint with its own monocular branch; drop --mono")
+        return Mono3R.load(checkpoint)
     if mono is not None:
         return Mono3R.from_checkpoints(pairwise=checkpoint, monocular=mono)
     return load_pairwise(checkpoint)
+
+
+def _is_mono3r_file(checkpoint) -> bool:
+    from ..checkpoints.dust3r import detect_format
+    from ..checkpoints.state_dict import ours_kind
+
+    return detect_format(checkpoint) == "ours" and ours_kind(checkpoint) == "mono3r"
+
+
+def staged_model(
+    checkpoint,
+    mono=None,
+    half: torch.dtype | None = None,
+    half_heads: bool = False,
+    cpu: bool = True,
+    check_pairwise=None,
+) -> StagedModel:
+    """A :class:`~mono3r.multiview.inference.StagedModel` over checkpoint files: each branch is
+    read (and cast to ``half``, converted for CPU inference when ``cpu``) only when
+    :func:`run_pairs` needs it. ``check_pairwise(net)`` runs right after the pairwise load."""
+    from ..checkpoints import load_monocular, load_pairwise
+    from ..checkpoints.mono3r import load_mono3r_part
+
+    own = _is_mono3r_file(checkpoint)
+    if own and mono is not None:
+        raise ValueError(f"{checkpoint} is a Mono3R checkpoint with its own monocular branch; drop --mono")
+
+    def prepare(module):
+        if half is not None:
+            module.half_precision_(half, **({"heads": half_heads} if isinstance(module, PairwiseNet) else {}))
+        if cpu:
+            optimize_for_cpu_inference_(module)
+        return module
+
+    def pairwise():
+        net = load_mono3r_part(checkpoint, "pairwise") if own else load_pairwise(checkpoint)
+        if check_pairwise is not None:
+            check_pairwise(net)
+        if (own or mono is not None) and net.cfg.head_type != "dpt":
+            raise ValueError("Mono3R needs a DPT-head pairwise network (the linear head has no feature map F_i)")
+        return prepare(net)
+
+    def monocular_and_refiner(net: PairwiseNet):
+        if own:
+            m, refiner = load_mono3r_part(checkpoint, "monocular"), load_mono3r_part(checkpoint, "refiner")
+        else:
+            m = load_monocular(mono)
+            refiner = Refiner(RefinerConfig(pair_dim=net.cfg.dpt_last_dim, mono_dim=Mono3R.mono_feature_dim(m)))
+        return prepare(m), prepare(refiner)
+
+    return StagedModel(pairwise, monocular_and_refiner if (own or mono is not None) else None)
 
 
 def _common_crop(views: list[View]) -> tuple[list[View], bool]:
@@ -67,9 +114,11 @@ def reconstruct(
 ) -> Scene:
     """Reconstruct a scene from images (a folder or a list of files).
 
-    A model loaded here from ``checkpoint`` is ours to convert: on CPU it gets
-    :func:`~mono3r.models.cpu_inference.optimize_for_cpu_inference_` (packed GEMM weights,
-    channels-last convs). A ``model`` passed in is used as it is.
+    A model loaded here from ``checkpoint`` is ours: it is loaded one branch at a time
+    (:func:`staged_model`; peak memory is the largest branch, not the sum) and, on CPU,
+    converted by :func:`~mono3r.models.cpu_inference.optimize_for_cpu_inference_` (packed GEMM
+    weights, channels-last convs); nothing of it is alive during global alignment. A
+    ``model`` passed in is used as it is.
 
     ``dtype`` 'bf16' / 'fp16' casts the transformer weights once; ``half_heads`` casts the
     pairwise heads too (faster decoding, a little less accurate: see ``bench/multiview.py``).
@@ -77,21 +126,28 @@ def reconstruct(
     timings = {}
     t0 = time.perf_counter()
     dtype = None if dtype == "fp32" else dtype  # the CLI's default spelling of "no half precision"
+
+    def check_size(pairwise: PairwiseNet):
+        trained = max(pairwise.cfg.img_size)
+        if trained in (224, 512) and size > trained:
+            raise ValueError(
+                f"the checkpoint was trained at {trained} px; --size {size} is larger (use --size {trained})"
+            )
+
     if model is None:
         if checkpoint is None:
             raise ValueError("reconstruct needs a checkpoint (or a model)")
-        model = load_model(checkpoint, mono)
-        if dtype in ("bf16", "fp16"):
-            # Our own copy: cast the transformer weights once (heads stay float32) instead of
-            # autocast, which re-casts every weight on every call.
-            model.half_precision_(torch.bfloat16 if dtype == "bf16" else torch.float16, heads=half_heads)
-            dtype = None
-        if torch.device(device).type == "cpu" and dtype is None:
-            optimize_for_cpu_inference_(model)
-    pairwise = model.pairwise if isinstance(model, Mono3R) else model
-    trained = max(pairwise.cfg.img_size)
-    if trained in (224, 512) and size > trained:
-        raise ValueError(f"the checkpoint was trained at {trained} px; --size {size} is larger (use --size {trained})")
+        # Our own copy, loaded one branch at a time (see StagedModel). Half precision casts the
+        # transformer weights once (heads stay float32 unless half_heads) instead of autocast,
+        # which re-casts every weight on every call.
+        half = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(dtype)
+        cpu = torch.device(device).type == "cpu"
+        model = staged_model(checkpoint, mono, half, half_heads, cpu=cpu, check_pairwise=check_size)
+        model_name = "Mono3R" if model.load_monocular is not None else "PairwiseNet"
+        dtype = None
+    else:
+        check_size(model.pairwise if isinstance(model, Mono3R) else model)
+        model_name = type(model).__name__
     timings["load model"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     views = load_images(inputs, size=size)
@@ -131,7 +187,7 @@ def reconstruct(
             "graph": graph,
             "size": size,
             "cropped_to_common_size": cropped,
-            "model": type(model).__name__,
+            "model": model_name,
             "min_conf": min_conf,
             "timings_s": timings,
             "alignment_loss": res.history[-1]["loss"],

@@ -1,0 +1,98 @@
+"""Staged multi-view inference: each branch loaded for its phase only, same results."""
+
+from __future__ import annotations
+
+import gc
+import weakref
+
+import pytest
+import torch
+from conftest import parity_file, tiny_checkpoints
+
+from mono3r.checkpoints import load_monocular, load_pairwise
+from mono3r.checkpoints.mono3r import load_mono3r_part
+from mono3r.models import Mono3R
+from mono3r.models.memory import is_released, release_weights_
+from mono3r.multiview import make_pairs, run_pairs
+from mono3r.multiview.inference import StagedModel
+from mono3r.multiview.reconstruct import staged_model
+
+
+@pytest.fixture(scope="module")
+def images():
+    g = torch.Generator().manual_seed(0)
+    return torch.rand(3, 3, 32, 48, generator=g) * 2 - 1
+
+
+@pytest.fixture(scope="module")
+def mono3r_file(tmp_path_factory):
+    torch.manual_seed(0)
+    model = Mono3R.from_checkpoints(**tiny_checkpoints())
+    torch.nn.init.normal_(model.refiner.delta_head[-1].weight, std=1e-2)  # a refiner that does something
+    return model.save(tmp_path_factory.mktemp("ckpt") / "mono3r.safetensors")
+
+
+def _same(a, b):
+    for k in ("pts1", "pts2", "conf1", "conf2"):
+        torch.testing.assert_close(getattr(a, k), getattr(b, k), rtol=1e-5, atol=1e-6)
+
+
+def test_staged_mono3r_file_matches_the_whole_model(images, mono3r_file):
+    pairs = make_pairs(3, "complete")
+    whole = run_pairs(Mono3R.load(mono3r_file), images, pairs, progress=False)
+    staged = run_pairs(staged_model(mono3r_file, cpu=False), images, pairs, progress=False)
+    _same(staged, whole)
+    converted = run_pairs(staged_model(mono3r_file, cpu=True), images, pairs, progress=False)
+    _same(converted, whole)
+
+
+def test_staged_dust3r_alone_matches(images):
+    path = parity_file("dust3r", "models", "tiny_dpt.pth")
+    pairs = make_pairs(3, "swin-1")
+    _same(
+        run_pairs(staged_model(path, cpu=False), images, pairs, progress=False),
+        run_pairs(load_pairwise(path), images, pairs, progress=False),
+    )
+
+
+def test_each_branch_is_released_after_its_phase(images):
+    ck = tiny_checkpoints()
+    refs, seen = {}, {}
+
+    def load_pw():
+        net = load_pairwise(ck["pairwise"])
+        refs["pairwise"] = weakref.ref(net)
+        return net
+
+    def load_mono(net):
+        # by the time the monocular branch loads, the pairwise encoder's weights are gone
+        seen["encoder released"] = all(is_released(m) for m in net.encoder_modules())
+        seen["decoder kept"] = not is_released(net.dec_blocks)
+        m = load_monocular(ck["monocular"])
+        refs["monocular"] = weakref.ref(m)
+        return m, Mono3R(net, m).refiner
+
+    pred = run_pairs(StagedModel(load_pw, load_mono), images, make_pairs(3, "complete"), progress=False)
+    gc.collect()
+    assert seen == {"encoder released": True, "decoder kept": True}
+    assert refs["pairwise"]() is None and refs["monocular"]() is None  # nothing outlives run_pairs
+    assert torch.isfinite(pred.pts1).all()
+
+
+def test_released_encoder_refuses_to_encode(images):
+    net = load_pairwise(parity_file("dust3r", "models", "tiny_dpt.pth")).release_encoder_()
+    with pytest.raises(RuntimeError, match="released"):
+        net.encode(images)
+    net2 = release_weights_(load_pairwise(parity_file("dust3r", "models", "tiny_dpt.pth")))
+    assert all(p.is_meta for p in net2.parameters()) and is_released(net2)
+
+
+def test_partial_read_equals_full_load(mono3r_file):
+    whole = Mono3R.load(mono3r_file)
+    for part in ("pairwise", "monocular", "refiner"):
+        got = load_mono3r_part(mono3r_file, part).state_dict()
+        ref = getattr(whole, part).state_dict()
+        assert got.keys() == ref.keys()
+        assert all(torch.equal(got[k], ref[k]) for k in ref)
+    with pytest.raises(ValueError, match="expected one of"):
+        load_mono3r_part(mono3r_file, "decoder")
