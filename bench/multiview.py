@@ -2,8 +2,8 @@
 refiner), random weights, 10 views at 224, complete graph (90 pairs).
 
 Runs the pipeline as ``reconstruct`` does with checkpoint files: a
-:class:`~mono3r.multiview.StagedModel` (pairwise network first, its encoder released after
-encoding, then the monocular branch + refiner; nothing alive during alignment), each branch
+:class:`~mono3r.multiview.StagedModel` (monocular branch first, dropped after its pass; then
+the pairwise network, its encoder released after encoding; nothing alive during alignment), each branch
 cast (``--dtype bf16``) and converted for CPU inference as it loads. ``--whole`` keeps the
 whole model in memory instead. Prints inference and alignment time, the peak RSS after each
 phase (the process high-water mark, so each figure includes the phases before it), and the
@@ -58,16 +58,16 @@ def skeleton(args) -> Mono3R:
 def staged(args) -> StagedModel:
     convert = not args.plain
 
-    def pairwise():
-        return random_weights_(skeleton(args).pairwise, convert)
+    def refiner(net, mono_dim):
+        ref = random_weights_(skeleton(args).refiner, convert)
+        torch.nn.init.normal_(ref.delta_head[-1].weight, std=1e-3)
+        return ref
 
-    def monocular_and_refiner(net):
-        m = skeleton(args)
-        refiner = random_weights_(m.refiner, convert)
-        torch.nn.init.normal_(refiner.delta_head[-1].weight, std=1e-3)
-        return random_weights_(m.monocular, convert), refiner
-
-    return StagedModel(pairwise, monocular_and_refiner)
+    return StagedModel(
+        lambda: random_weights_(skeleton(args).pairwise, convert),
+        lambda: random_weights_(skeleton(args).monocular, convert),
+        refiner,
+    )
 
 
 def whole(args) -> Mono3R:

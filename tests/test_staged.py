@@ -11,7 +11,7 @@ from conftest import parity_file, tiny_checkpoints
 
 from mono3r.checkpoints import load_monocular, load_pairwise
 from mono3r.checkpoints.mono3r import load_mono3r_part
-from mono3r.models import Mono3R
+from mono3r.models import Mono3R, Refiner, RefinerConfig
 from mono3r.models.memory import is_released, release_weights_
 from mono3r.multiview import make_pairs, run_pairs
 from mono3r.multiview.inference import StagedModel
@@ -59,24 +59,31 @@ def test_each_branch_is_released_after_its_phase(images):
     ck = tiny_checkpoints()
     refs, seen = {}, {}
 
+    def load_mono():
+        m = load_monocular(ck["monocular"])
+        refs["monocular"] = weakref.ref(m)
+        return m
+
     def load_pw():
+        gc.collect()
+        seen["monocular gone before the pairwise load"] = refs["monocular"]() is None
         net = load_pairwise(ck["pairwise"])
         refs["pairwise"] = weakref.ref(net)
         return net
 
-    def load_mono(net):
-        # by the time the monocular branch loads, the pairwise encoder's weights are gone
+    def load_ref(net, mono_dim):
+        # by the time the pairs run, the pairwise encoder's weights are gone
         seen["encoder released"] = all(is_released(m) for m in net.encoder_modules())
         seen["decoder kept"] = not is_released(net.dec_blocks)
-        m = load_monocular(ck["monocular"])
-        refs["monocular"] = weakref.ref(m)
-        return m, Mono3R(net, m).refiner
+        return Refiner(RefinerConfig(pair_dim=net.cfg.dpt_last_dim, mono_dim=mono_dim))
 
-    pred = run_pairs(StagedModel(load_pw, load_mono), images, make_pairs(3, "complete"), progress=False)
+    pred = run_pairs(StagedModel(load_pw, load_mono, load_ref), images, make_pairs(3, "complete"), progress=False)
     gc.collect()
-    assert seen == {"encoder released": True, "decoder kept": True}
-    assert refs["pairwise"]() is None and refs["monocular"]() is None  # nothing outlives run_pairs
+    assert seen == {"monocular gone before the pairwise load": True, "encoder released": True, "decoder kept": True}
+    assert refs["pairwise"]() is None  # nothing outlives run_pairs
     assert torch.isfinite(pred.pts1).all()
+    with pytest.raises(ValueError, match="both load_monocular and load_refiner"):
+        run_pairs(StagedModel(load_pw, load_mono), images, make_pairs(3, "complete"), progress=False)
 
 
 def test_released_encoder_refuses_to_encode(images):

@@ -11,7 +11,6 @@ pair: both pointmaps and confidences, float32.
 from __future__ import annotations
 
 import contextlib
-import gc
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from ..models import ImageCache, Mono3R, MonoPrediction, PairwiseEncoding, PairwiseNet, Refiner
+from ..models.memory import return_memory_to_os, weights_in_own_pages
 from ..models.mono3r import decode_and_refine, monocular_prediction
 from .align import PairPredictions
 
@@ -29,17 +29,17 @@ from .align import PairPredictions
 class StagedModel:
     """A model whose branches :func:`run_pairs` loads one phase at a time, so peak memory is
     the largest phase, not the whole model (full-size Mono3R in float32: 3.55 GB of weights;
-    the pairwise network alone 2.28 GB, its decoder + heads 1.1 GB).
+    MoGe ViT-L 1.26 GB, the pairwise network 2.28 GB, its decoder + heads 1.1 GB).
 
-    ``load_pairwise() -> PairwiseNet``: loaded first; its encoder weights are released once
-    every image is encoded. ``load_monocular(pairwise) -> (MoGe, Refiner)`` (None: DUSt3R
-    alone): loaded after that (the pairwise network is passed for the refiner's widths); the
-    monocular branch is dropped once every image has its prediction.
-    Loaders must return modules nothing else refers to (else their memory cannot be returned).
+    Order: ``load_monocular() -> MoGe`` (None: DUSt3R alone), run on every image, dropped;
+    ``load_pairwise() -> PairwiseNet``, its encoder weights released once every image is
+    encoded; ``load_refiner(pairwise, mono_feature_dim) -> Refiner`` for the pairs. Loaders
+    must return modules nothing else refers to (else their memory cannot be returned).
     """
 
     load_pairwise: Callable[[], PairwiseNet]
-    load_monocular: Callable[[PairwiseNet], tuple[nn.Module, Refiner]] | None = None
+    load_monocular: Callable[[], nn.Module] | None = None
+    load_refiner: Callable[[PairwiseNet, int], Refiner] | None = None
 
 
 def autocast_context(device: torch.device, dtype: str | None):
@@ -71,45 +71,51 @@ def run_pairs(
     v, _, h, w = images.shape
     timings = {} if timings is None else timings
     staged = isinstance(model, StagedModel)
-    t0 = time.perf_counter()
-    if staged:
-        pairwise, refiner = model.load_pairwise(), None
-        timings["load pairwise"] = time.perf_counter() - t0
-    elif isinstance(model, Mono3R):
-        pairwise, refiner = model.pairwise, model.refiner
-    else:
-        pairwise, refiner = model, None
-    pairwise = pairwise.to(device).eval()
+    if staged and (model.load_monocular is None) != (model.load_refiner is None):
+        raise ValueError("a StagedModel needs both load_monocular and load_refiner, or neither (DUSt3R alone)")
     chunks = [images[k : k + batch_size].to(device) for k in range(0, v, batch_size)]
 
+    def load(name: str, fn, *args):
+        t0 = time.perf_counter()
+        with weights_in_own_pages():
+            module = fn(*args)
+        timings[f"load {name}"] = time.perf_counter() - t0
+        return module.to(device).eval()
+
+    # 1. monocular branch (Mono3R only), every image
+    mono, mono_dim = None, 0
+    if staged and model.load_monocular is not None or isinstance(model, Mono3R):
+        monocular = load("monocular", model.load_monocular) if staged else model.monocular.to(device).eval()
+        mono_dim = Mono3R.mono_feature_dim(monocular)
+        t0 = time.perf_counter()
+        with autocast_context(device, dtype):
+            bar = tqdm(chunks, desc="monocular", disable=not progress, unit="batch")
+            mono = MonoPrediction.cat([monocular_prediction(monocular, c) for c in bar])
+        del monocular
+        if staged:
+            return_memory_to_os()
+        timings["monocular"] = time.perf_counter() - t0
+
+    # 2. pairwise encoder, every image
+    if staged:
+        pairwise = load("pairwise", model.load_pairwise)
+    else:
+        pairwise = (model.pairwise if isinstance(model, Mono3R) else model).to(device).eval()
     t0 = time.perf_counter()
     with autocast_context(device, dtype):
         bar = tqdm(chunks, desc="encode images", disable=not progress, unit="batch")
         encoding = PairwiseEncoding.cat([pairwise.encode(c) for c in bar])
     if staged:
         pairwise.release_encoder_()
-        gc.collect()
+        return_memory_to_os()
     timings["encode"] = time.perf_counter() - t0
 
+    # 3. pairs
+    refiner = None
     cache: PairwiseEncoding | ImageCache = encoding
-    if refiner is not None or (staged and model.load_monocular is not None):
-        t0 = time.perf_counter()
-        if staged:
-            monocular, refiner = model.load_monocular(pairwise)
-            timings["load monocular"] = time.perf_counter() - t0
-        else:
-            monocular = model.monocular
-        monocular = monocular.to(device).eval()
-        t0 = time.perf_counter()
-        with autocast_context(device, dtype):
-            bar = tqdm(chunks, desc="monocular", disable=not progress, unit="batch")
-            mono = MonoPrediction.cat([monocular_prediction(monocular, c) for c in bar])
-        del monocular
-        gc.collect()
+    if mono is not None:
+        refiner = load("refiner", model.load_refiner, pairwise, mono_dim) if staged else model.refiner.to(device).eval()
         cache = ImageCache(images.to(device), encoding, mono)
-        refiner = refiner.to(device).eval()
-        timings["monocular"] = time.perf_counter() - t0
-
     t0 = time.perf_counter()
     e = len(pairs)
     out = PairPredictions(

@@ -69,15 +69,21 @@ def staged_model(
             raise ValueError("Mono3R needs a DPT-head pairwise network (the linear head has no feature map F_i)")
         return prepare(net)
 
-    def monocular_and_refiner(net: PairwiseNet):
-        if own:
-            m, refiner = load_mono3r_part(checkpoint, "monocular"), load_mono3r_part(checkpoint, "refiner")
-        else:
-            m = load_monocular(mono)
-            refiner = Refiner(RefinerConfig(pair_dim=net.cfg.dpt_last_dim, mono_dim=Mono3R.mono_feature_dim(m)))
-        return prepare(m), prepare(refiner)
+    def monocular():
+        return prepare(load_mono3r_part(checkpoint, "monocular") if own else load_monocular(mono))
 
-    return StagedModel(pairwise, monocular_and_refiner if (own or mono is not None) else None)
+    def refiner(net: PairwiseNet, mono_dim: int) -> Refiner:
+        if own:
+            ref = load_mono3r_part(checkpoint, "refiner")
+            if ref.cfg.pair_dim != net.cfg.dpt_last_dim or ref.cfg.mono_dim != mono_dim:
+                raise ValueError(f"{checkpoint}: refiner widths do not match the branches' feature widths")
+        else:
+            ref = Refiner(RefinerConfig(pair_dim=net.cfg.dpt_last_dim, mono_dim=mono_dim))
+        return prepare(ref)
+
+    if own or mono is not None:
+        return StagedModel(pairwise, monocular, refiner)
+    return StagedModel(pairwise)
 
 
 def _common_crop(views: list[View]) -> tuple[list[View], bool]:
