@@ -59,7 +59,10 @@ def staged(args) -> StagedModel:
     convert = not args.plain
 
     def refiner(net, mono_dim):
-        ref = random_weights_(skeleton(args).refiner, convert)
+        ref = skeleton(args).refiner
+        if args.half_heads:
+            ref.half_precision_(torch.bfloat16)
+        ref = random_weights_(ref, convert)
         torch.nn.init.normal_(ref.delta_head[-1].weight, std=1e-3)
         return ref
 
@@ -85,15 +88,17 @@ def main():
     ap.add_argument("--batch-size", type=int, default=4)
     ap.add_argument("--reencode-pairs", type=int, default=6)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--half-heads", action="store_true", help="with --dtype bf16: pairwise heads in bf16 too")
+    ap.add_argument(
+        "--half-heads", action="store_true", help="with --dtype bf16: pairwise heads and refiner in bf16 too"
+    )
     ap.add_argument("--plain", action="store_true", help="skip optimize_for_cpu_inference_ (what reconstruct does)")
     ap.add_argument("--whole", action="store_true", help="whole model in memory instead of a StagedModel")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     print(
-        f"{args.dtype}{' + bf16 pairwise heads' if args.half_heads else ''} (bf16 = transformer weights in bf16, "
-        f"refiner and monocular head fp32); {'whole model' if args.whole else 'staged'}; batch {args.batch_size}; "
+        f"{args.dtype}{' + bf16 pairwise heads and refiner' if args.half_heads else ''} (bf16 = transformer "
+        f"weights in bf16, monocular head fp32); {'whole model' if args.whole else 'staged'}; batch {args.batch_size}; "
         f"peak RSS at start {peak_rss_gb():.2f} GB"
     )
     images = torch.rand(args.views, 3, 224, 224) * 2 - 1
@@ -106,7 +111,12 @@ def main():
     pred = run_pairs(model, images, pairs, batch_size=args.batch_size, progress=False, timings=timings)
     cached = time.perf_counter() - t
     phases = ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())
-    print(f"cached inference, {len(pairs)} pairs: {cached:.1f} s  ({phases}); peak RSS {peak_rss_gb():.2f} GB")
+    loading = sum(v for k, v in timings.items() if k.startswith("load "))
+    cached -= loading  # random initialisation stands in for reading checkpoints: not inference
+    print(
+        f"cached inference, {len(pairs)} pairs: {cached:.1f} s without weight loading ({phases}); "
+        f"peak RSS {peak_rss_gb():.2f} GB"
+    )
     if not args.whole:
         del model
     gc.collect()

@@ -189,7 +189,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="precision of the transformers (weights cast once); heads and refiner stay fp32",
     )
     rec.add_argument(
-        "--half-heads", action="store_true", help="with --dtype bf16/fp16: run the pairwise heads in it too (faster)"
+        "--half-heads",
+        action="store_true",
+        help="with --dtype bf16/fp16: run the pairwise heads and the refiner in it too (faster)",
     )
     rec.add_argument("--batch-size", type=int, default=4)
     rec.add_argument("--quiet", action="store_true", help="no progress bars")

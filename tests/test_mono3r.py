@@ -66,6 +66,54 @@ def test_refiner_is_scale_equivariant():
     torch.testing.assert_close(out2[-1], out1[-1] * k, rtol=1e-10, atol=1e-10)
 
 
+def _refiner_inputs(b=2, h=32, w=32, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    pts = torch.randn(b, h, w, 3, generator=g) + torch.tensor([0, 0, 4.0])
+    return dict(
+        pts=pts,
+        mono=pts + 0.1 * torch.randn(pts.shape, generator=g),
+        mono_feat=torch.randn(b, 64, h, w, generator=g),
+        pair_feat=torch.randn(b, 16, h, w, generator=g),
+        conf=1 + torch.rand(b, h, w, generator=g),
+        image=torch.rand(b, 3, h, w, generator=g) * 2 - 1,
+        is_ref_view=torch.tensor([True, False]),
+        scale=torch.full((b,), 4.0),
+    )
+
+
+def test_refiner_feature_chunks_and_bf16():
+    torch.manual_seed(0)
+    ref = Refiner(RefinerConfig(pair_dim=16, mono_dim=64, cond_dim=16, point_dim=8, head_dim=16))
+    x = _refiner_inputs()
+    fresh = ref(**x)[-1]
+    assert torch.equal(fresh, x["pts"])  # identity at init
+    _perturb(ref)
+    with torch.no_grad():
+        whole = ref(**x)
+        split = ref(**{**x, "mono_feat": x["mono_feat"].split(1), "pair_feat": x["pair_feat"].split(1)})
+        for a, b in zip(whole, split):
+            torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)  # per-view chunks: same values
+        half = ref.half_precision_(torch.bfloat16)(**x)
+    assert ref.dtype == torch.bfloat16 and half[-1].dtype == torch.float32
+    delta, delta_half = whole[-1] - x["pts"], half[-1] - x["pts"]
+    assert delta.abs().max() > 1e-2  # the perturbed refiner does move the points
+    assert ((delta_half - delta).norm() / delta.norm()) < 2e-2  # bf16 convs: the update to ~1 %
+
+
+def test_refiner_bf16_at_full_size_widths():
+    """The released widths (F_i 128, F̂_i 64 channels) in bf16 against float32."""
+    torch.manual_seed(0)
+    ref = Refiner(RefinerConfig())
+    x = _refiner_inputs(h=64, w=64)
+    x["mono_feat"] = torch.randn(2, 64, 64, 64)
+    x["pair_feat"] = torch.randn(2, 128, 64, 64)
+    _perturb(ref)
+    with torch.no_grad():
+        delta = ref(**x)[-1] - x["pts"]
+        delta_half = ref.half_precision_(torch.bfloat16)(**x)[-1] - x["pts"]
+    assert ((delta_half - delta).norm() / delta.norm()) < 3e-2
+
+
 def test_mono3r_scale_equivariance_end_to_end(model):
     """Scaling P^0 (and therefore M_i) by k scales every refined iterate by k."""
     _perturb(model.refiner, seed=3)
@@ -79,8 +127,8 @@ def test_mono3r_scale_equivariance_end_to_end(model):
             k = 5.0
             orig = model.pairwise.decode
 
-            def scaled(e1, e2):
-                o = orig(e1, e2)
+            def scaled(e1, e2, **kwargs):
+                o = orig(e1, e2, **kwargs)
                 o.pts1, o.pts2 = o.pts1 * k, o.pts2 * k
                 return o
 

@@ -124,11 +124,13 @@ class Mono3R(nn.Module):
         return load_mono3r(path).to(device)
 
     def half_precision_(self, dtype: torch.dtype = torch.bfloat16, heads: bool = False) -> Mono3R:
-        """Transformer weights of both branches in ``dtype``; the refiner and the monocular head
-        stay float32, the pairwise heads too unless ``heads`` (they are most of the per-pair
-        cost once the transformers run in half precision)."""
+        """Transformer weights of both branches in ``dtype``; the monocular head stays float32,
+        and so do the pairwise heads and the refiner unless ``heads`` (they are most of the
+        per-pair cost once the transformers run in half precision)."""
         self.pairwise.half_precision_(dtype, heads=heads)
         self.monocular.half_precision_(dtype)
+        if heads:
+            self.refiner.half_precision_(dtype)
         return self
 
     def train(self, mode: bool = True):
@@ -198,7 +200,7 @@ def decode_and_refine(
     pairwise: PairwiseNet, refiner: Refiner, c1: ImageCache, c2: ImageCache, iters: int | None = None
 ) -> Mono3ROutput:
     """Per pair: decoder + DPT heads, Umeyama alignment of each view's monocular pointmap, refinement."""
-    out = pairwise.decode(c1.encoding, c2.encoding)
+    out = pairwise.decode(c1.encoding, c2.encoding, feature_dtype=refiner.dtype)
     p1, p2 = out.pts1, out.pts2
     b = p1.shape[0]
     sims, aligned = [], []
@@ -213,8 +215,8 @@ def decode_and_refine(
     refined = refiner(
         pts=torch.cat([p1, p2]),
         mono=torch.cat(aligned),
-        mono_feat=torch.cat([c1.mono.feature, c2.mono.feature]),
-        pair_feat=torch.cat([out.feat1, out.feat2]),
+        mono_feat=(c1.mono.feature, c2.mono.feature),  # per view: no full-resolution concatenation
+        pair_feat=(out.feat1, out.feat2),
         conf=torch.cat([out.conf1, out.conf2]),
         image=torch.cat([c1.image, c2.image]).to(p1.dtype),
         is_ref_view=flags,

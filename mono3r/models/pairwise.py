@@ -342,13 +342,16 @@ class PairwiseNet(nn.Module):
                     feat[group] = f
             return raw, feat
 
-    def decode(self, enc1: PairwiseEncoding, enc2: PairwiseEncoding) -> PairwiseOutput:
-        """Decode pairs from their encodings (row ``b`` of ``enc1`` pairs with row ``b`` of ``enc2``)."""
+    def decode(
+        self, enc1: PairwiseEncoding, enc2: PairwiseEncoding, feature_dtype: torch.dtype = torch.float32
+    ) -> PairwiseOutput:
+        """Decode pairs from their encodings (row ``b`` of ``enc1`` pairs with row ``b`` of ``enc2``).
+        Pointmaps and confidences are float32; the DPT features ``feature_dtype``."""
         tok1, tok2 = self.decode_tokens(enc1, enc2)
         raw1, feat1 = self._run_head(self.downstream_head1, tok1, enc1)
         raw2, feat2 = self._run_head(self.downstream_head2, tok2, enc2)
         raw1, raw2 = raw1.float(), raw2.float()
-        feat1, feat2 = (f.float() if f is not None else None for f in (feat1, feat2))
+        feat1, feat2 = (f.to(feature_dtype) if f is not None else None for f in (feat1, feat2))
         dm, cm = self.cfg.depth_mode, self.cfg.conf_mode
         return PairwiseOutput(
             pts1=postprocess_depth(raw1[..., :3], dm),

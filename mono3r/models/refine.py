@@ -27,6 +27,7 @@ images ``(B, 3, H, W)`` in ``[-1, 1]``. ``H, W`` must be multiples of ``stride``
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import torch
@@ -126,12 +127,21 @@ class Refiner(nn.Module):
         m = torch.cat([valid1.flatten(1), valid2.flatten(1)], dim=1).to(d.dtype)
         return ((d * m).sum(1) / m.sum(1).clamp_min(1)).clamp_min(1e-8)
 
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.cond_encoder[0].weight.dtype
+
+    def half_precision_(self, dtype: torch.dtype = torch.bfloat16) -> Refiner:
+        """Convolutions in ``dtype``; the pointmap updates are still accumulated in the
+        caller's precision (so a zero residual still leaves ``P^0`` unchanged)."""
+        return self.to(dtype)
+
     def forward(
         self,
         pts: torch.Tensor,
         mono: torch.Tensor,
-        mono_feat: torch.Tensor,
-        pair_feat: torch.Tensor,
+        mono_feat: torch.Tensor | Sequence[torch.Tensor],
+        pair_feat: torch.Tensor | Sequence[torch.Tensor],
         conf: torch.Tensor,
         image: torch.Tensor,
         is_ref_view: torch.Tensor,
@@ -141,11 +151,14 @@ class Refiner(nn.Module):
         """Refine one batch of views; returns ``[P^1, ..., P^N]`` each ``(B, H, W, 3)``.
 
         ``scale (B,)`` is the pair's normaliser (see ``pair_scale``); ``is_ref_view (B,)`` bool.
+        The two feature maps may also be given as sequences of batch chunks (e.g. one per
+        view of a pair): they are then never concatenated at full resolution.
         """
         b, h, w, _ = pts.shape
         s = self.cfg.stride
         if h % s or w % s:
             raise ValueError(f"refinement needs H, W divisible by {s}, got {h}x{w}")
+        dt = self.dtype
         k = scale.to(pts.dtype)[:, None, None, None]
         cur = pts
         m = mono / k
@@ -158,8 +171,10 @@ class Refiner(nn.Module):
         parts = [chw(m), mono_feat, pair_feat, conf.clamp_min(1e-6).log()[:, None], image]
         cond, c0 = first.bias[:, None, None], 0
         for part in parts:
-            c1 = c0 + part.shape[1]
-            cond = cond + F.conv2d(part, first.weight[:, c0:c1], stride=s)
+            chunks = list(part) if isinstance(part, (list, tuple)) else [part]
+            c1 = c0 + chunks[0].shape[1]
+            wt = first.weight[:, c0:c1]
+            cond = cond + _cat([_patchify_conv(c, wt, s) for c in chunks])
             c0 = c1
         # The view flag is constant over the image: its conv is a per-view bias.
         flag = is_ref_view.to(cond.dtype)[:, None, None, None]
@@ -167,13 +182,14 @@ class Refiner(nn.Module):
         cond = self.cond_encoder[1:](cond)
         # Context and the gates' conv of the (fixed) conditioning features: once, not per step.
         fixed = self.context(cond) + self.gru.input_terms(cond, bias=True)
-        hidden = torch.tanh(F.avg_pool2d(mono_feat, s))
+        mono_chunks = list(mono_feat) if isinstance(mono_feat, (list, tuple)) else [mono_feat]
+        hidden = torch.tanh(_cat([F.avg_pool2d(c.to(dt), s) for c in mono_chunks]))
         out = []
         for _ in range(self.cfg.iters if iters is None else iters):
             p = cur / k
-            points = self.point_encoder(chw(torch.cat([p, m - p], dim=-1)))
+            points = self.point_encoder(chw(torch.cat([p, m - p], dim=-1)).to(dt))
             hidden = self.gru(hidden, fixed + self.gru.input_terms(points, start=self.cfg.cond_dim))
-            delta = F.pixel_shuffle(self.delta_head(hidden), s).permute(0, 2, 3, 1)
+            delta = F.pixel_shuffle(self.delta_head(hidden), s).permute(0, 2, 3, 1).to(cur.dtype)
             # Update in the caller's units, so a zero residual leaves P^j bit-for-bit unchanged.
             cur = cur + delta * k
             out.append(cur)
@@ -195,3 +211,16 @@ class Refiner(nn.Module):
         once = cost(*convs(self.cond_encoder), self.context) + 3 * gate * cfg.cond_dim
         each = cost(*convs(self.point_encoder), *convs(self.delta_head)) + 3 * gate * (cfg.mono_dim + cfg.point_dim)
         return once + cfg.iters * each
+
+
+def _patchify_conv(x: torch.Tensor, w: torch.Tensor, s: int) -> torch.Tensor:
+    """``conv2d(x, w, stride=s)`` in ``w``'s dtype. On CPU, torch 2.13's bf16 convolution gets
+    kernel = stride >= 4 convs with exactly 16 input channels wrong (relative error about
+    1.2, measured; 15, 17, 32, ... channels are right to 3e-3): those run in float32."""
+    if x.device.type == "cpu" and w.dtype in (torch.bfloat16, torch.float16) and w.shape[1] == 16:
+        return F.conv2d(x.float(), w.float(), stride=s).to(w.dtype)
+    return F.conv2d(x.to(w.dtype), w, stride=s)
+
+
+def _cat(chunks: list[torch.Tensor]) -> torch.Tensor:
+    return chunks[0] if len(chunks) == 1 else torch.cat(chunks)

@@ -115,6 +115,8 @@ def run_pairs(
     cache: PairwiseEncoding | ImageCache = encoding
     if mono is not None:
         refiner = load("refiner", model.load_refiner, pairwise, mono_dim) if staged else model.refiner.to(device).eval()
+        # the refiner reads the mono features in its own precision: cast once, not per pair
+        mono = MonoPrediction(mono.points, mono.valid, mono.feature.to(refiner.dtype))
         cache = ImageCache(images.to(device), encoding, mono)
     t0 = time.perf_counter()
     e = len(pairs)

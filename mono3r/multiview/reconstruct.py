@@ -55,8 +55,14 @@ def staged_model(
         raise ValueError(f"{checkpoint} is a Mono3R checkpoint with its own monocular branch; drop --mono")
 
     def prepare(module):
-        if half is not None:
-            module.half_precision_(half, **({"heads": half_heads} if isinstance(module, PairwiseNet) else {}))
+        if isinstance(module, PairwiseNet):
+            if half is not None:
+                module.half_precision_(half, heads=half_heads)
+        elif isinstance(module, Refiner):
+            if half is not None and half_heads:
+                module.half_precision_(half)
+        elif half is not None:
+            module.half_precision_(half)
         if cpu:
             optimize_for_cpu_inference_(module)
         return module
