@@ -93,6 +93,12 @@ def main():
     )
     ap.add_argument("--plain", action="store_true", help="skip optimize_for_cpu_inference_ (what reconstruct does)")
     ap.add_argument("--whole", action="store_true", help="whole model in memory instead of a StagedModel")
+    ap.add_argument(
+        "--errors",
+        type=int,
+        default=0,
+        help="last: N pairs through fp32 and --dtype variants of one model (refiner with random weights), errors",
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -142,6 +148,33 @@ def main():
         f"re-encoding per pair: {per_pair:.2f} s/pair -> {reencode:.1f} s for {len(pairs)} pairs "
         f"(extrapolated from {len(sub)}); caching speed-up x{reencode / cached:.2f}"
     )
+    if args.errors:
+        del model
+        gc.collect()
+        print(f"{args.dtype} vs fp32 on {args.errors} pairs:")
+        compare_precisions(args, images, pairs[: args.errors])
+
+
+def compare_precisions(args, images, pairs):
+    """Relative error of the --dtype variant against fp32 (both converted for CPU), same weights."""
+    import copy
+
+    from common import rel_err, rel_l2
+
+    torch.manual_seed(1)
+    base = random_weights_(skeleton(argparse.Namespace(dtype="fp32", half_heads=False)), convert=False)
+    for p in base.refiner.parameters():  # a refiner that moves the points, so its precision shows
+        torch.nn.init.normal_(p, std=0.02)
+    half = copy.deepcopy(base)
+    if args.dtype == "bf16":
+        half.half_precision_(torch.bfloat16, heads=args.half_heads)
+    optimize_for_cpu_inference_(base)
+    optimize_for_cpu_inference_(half)
+    ref = run_pairs(base, images, pairs, batch_size=2, progress=False)
+    got = run_pairs(half, images, pairs, batch_size=2, progress=False)
+    for k in ("pts1", "pts2", "conf1", "conf2"):
+        a, b = getattr(got, k), getattr(ref, k)
+        print(f"  {k}: max rel {rel_err(a, b):.2e}, L2 rel {rel_l2(a, b):.2e}")
 
 
 if __name__ == "__main__":
