@@ -58,6 +58,12 @@ def _cmd_reconstruct(args) -> int:
         f"total {t2 - t0:.1f} s; mean confidence {scene.conf.mean():.3f}; "
         f"{100 * scene.mask.mean():.1f}% of pixels above --min-conf {args.min_conf}"
     )
+    if not scene.mask.any():
+        print(
+            f"warning: no pixel reaches --min-conf {args.min_conf} (highest confidence {scene.conf.max():.3f}): "
+            "the point cloud and COLMAP points are empty; lower --min-conf",
+            file=sys.stderr,
+        )
     for k, p in files.items():
         print(f"  {k:8s} -> {p}")
     return 0

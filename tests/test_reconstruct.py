@@ -201,3 +201,18 @@ def test_reconstruct_converts_its_own_model_for_cpu(photos, monkeypatch, dtype):
     monkeypatch.setattr(rec, "optimize_for_cpu_inference_", lambda m: converted.append(m) or real(m))
     rec.reconstruct(photos, checkpoint=tiny_checkpoints()["pairwise"], size=64, dtype=dtype, iters=1, progress=False)
     assert len(converted) == 1
+
+
+def test_exports_when_no_pixel_passes_the_threshold(reconstruction, tmp_path):
+    """A scene whose confidences are all below --min-conf still exports every file."""
+    import trimesh
+
+    from mono3r.io.export import export_all
+
+    scene = Scene.load(reconstruction / "scene.npz")
+    scene.mask[:] = False
+    export_all(scene, tmp_path)
+    glb = trimesh.load(tmp_path / "scene.glb")
+    assert "points" not in glb.geometry and sum(k.startswith("camera_") for k in glb.geometry) == 4
+    assert b"element vertex 0\n" in (tmp_path / "points.ply").read_bytes()[:400]
+    assert (tmp_path / "colmap" / "points3D.txt").is_file() and (tmp_path / "cameras.json").is_file()

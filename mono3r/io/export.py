@@ -74,9 +74,12 @@ def _trimesh_scene(scene: Scene, max_points: int):
 
     xyz, rgb, _ = _points(scene, max_points)
     tscene = trimesh.Scene()
-    colors = np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], 1)
-    tscene.add_geometry(trimesh.PointCloud(xyz, colors=colors), geom_name="points")
-    extent = np.linalg.norm(xyz.max(0) - xyz.min(0)) if len(xyz) else 1.0
+    if len(xyz):  # no pixel above the confidence threshold: cameras only (glTF has no empty clouds)
+        colors = np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], 1)
+        tscene.add_geometry(trimesh.PointCloud(xyz, colors=colors), geom_name="points")
+    centres = scene.cam2world[:, :3, 3]
+    spread = xyz if len(xyz) else centres
+    extent = np.linalg.norm(spread.max(0) - spread.min(0)) if len(spread) > 1 else 1.0
     size = 0.05 * max(extent, 1e-6)
     h, w = scene.hw
     for k in range(scene.num_views):
