@@ -268,8 +268,12 @@ def test_half_precision_trunks_keep_float32_outputs():
         out = net(x1, x2)
     assert net.enc_blocks[0].attn.qkv.weight.dtype == torch.bfloat16
     assert net.downstream_head1.dpt.head[4].weight.dtype == torch.float32
+    # mixed precision: norms (and the residual stream) stay float32
+    assert net.enc_blocks[0].norm1.weight.dtype == torch.float32 and net.dec_norm.weight.dtype == torch.float32
+    assert net.encode(x1).tokens.dtype == torch.float32
     assert out.pts1.dtype == torch.float32 and out.feat1.dtype == torch.float32
-    assert (out.pts1 - ref.pts1).abs().max() / ref.pts1.abs().max() < 5e-2
+    # 9.9e-3 measured; with the residual stream in bf16 too it was 1.7e-2
+    assert (out.pts1 - ref.pts1).abs().max() / ref.pts1.abs().max() < 1.3e-2
     assert (out.conf2 - ref.conf2).abs().max() / ref.conf2.abs().max() < 1e-2
     m = Mono3R.from_checkpoints(**tiny_checkpoints()).eval()
     with torch.no_grad():

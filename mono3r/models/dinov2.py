@@ -124,7 +124,8 @@ class DINOv2(nn.Module):
         """
         b, _, h, w = img.shape
         p = self.cfg.patch_size
-        x = self.patch_embed(img.to(self.patch_embed.proj.weight.dtype))
+        # the residual stream is float32 whatever the weights (see half_precision_matmuls_)
+        x = self.patch_embed(img.to(self.patch_embed.proj.weight.dtype)).float()
         x = torch.cat([self.cls_token.expand(b, -1, -1), x], dim=1)
         x = x + self.position_embedding(h // p, w // p).to(x.dtype)
         if self.cfg.num_register_tokens:

@@ -30,6 +30,7 @@ from ..geometry import depth_to_points_normalized, intrinsics_from_focal_center,
 from ..geometry.focal import recover_focal_shift
 from .dinov2 import DINOv2
 from .layers.conv import ResidualConvBlock, UpConv
+from .layers.precision import half_precision_matmuls_
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -100,8 +101,10 @@ class MonocularBase(nn.Module):
     version: int
 
     def half_precision_(self, dtype: torch.dtype = torch.bfloat16):
-        """Cast the DINOv2 backbone to ``dtype`` in place (the conv heads stay float32)."""
-        (self.backbone if self.version == 1 else self.encoder.backbone).to(dtype)
+        """Mixed precision for the DINOv2 backbone, in place: linear and conv weights in
+        ``dtype``, norms, tokens and the residual stream float32
+        (:func:`~mono3r.models.layers.half_precision_matmuls_`). The conv heads stay float32."""
+        half_precision_matmuls_(self.backbone if self.version == 1 else self.encoder.backbone, dtype)
         return self
 
     def tokens_for_level(self, resolution_level: int) -> int:

@@ -22,7 +22,16 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from .layers import DecoderBlock, DPTCore, EncoderBlock, grid_positions, layer_norm, rope_table
+from .layers import (
+    DecoderBlock,
+    DPTCore,
+    EncoderBlock,
+    grid_positions,
+    half_precision_matmuls_,
+    layer_norm,
+    rope_table,
+    weight_dtype,
+)
 from .layers.patch_embed import PatchEmbed
 from .memory import release_weights_
 
@@ -281,7 +290,9 @@ class PairwiseNet(nn.Module):
             transposed = self._transposed(true_shape, h, w)
             transposed = transposed if bool(transposed.any()) else None
         x, pos = self.patch_embed(img, transposed)
-        rope = rope_table(pos, self.cfg.enc_embed_dim // self.cfg.enc_num_heads, self.cfg.rope_base).to(x.dtype)
+        x = x.float()  # the residual stream is float32 whatever the weights (half_precision_)
+        hd = self.cfg.enc_embed_dim // self.cfg.enc_num_heads
+        rope = rope_table(pos, hd, self.cfg.rope_base).to(weight_dtype(self.enc_blocks[0].attn.qkv))
         for blk in self.enc_blocks:
             x = blk(x, rope)
         return PairwiseEncoding(self.enc_norm(x), pos, true_shape, (h, w), transposed)
@@ -300,9 +311,11 @@ class PairwiseNet(nn.Module):
     ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """Token lists the heads read: ``[enc_out, block_0, ..., dec_norm(block_{L-1})]`` per view."""
         hd = self.cfg.dec_embed_dim // self.cfg.dec_num_heads
-        f1, f2 = self.decoder_embed(enc1.tokens), self.decoder_embed(enc2.tokens)
-        r1 = rope_table(enc1.positions, hd, self.cfg.rope_base).to(f1.dtype)
-        r2 = rope_table(enc2.positions, hd, self.cfg.rope_base).to(f2.dtype)
+        dt = weight_dtype(self.decoder_embed)
+        f1, f2 = (self.decoder_embed(e.tokens.to(dt)).float() for e in (enc1, enc2))
+        dt = weight_dtype(self.dec_blocks[0].attn.qkv)
+        r1 = rope_table(enc1.positions, hd, self.cfg.rope_base).to(dt)
+        r2 = rope_table(enc2.positions, hd, self.cfg.rope_base).to(dt)
         out1, out2 = [enc1.tokens], [enc2.tokens]
         for blk1, blk2 in zip(self.dec_blocks, self.dec_blocks2):
             # Lockstep: both blocks read the other view's tokens from the previous layer.
@@ -411,19 +424,16 @@ class PairwiseNet(nn.Module):
         return self
 
     def half_precision_(self, dtype: torch.dtype = torch.bfloat16, heads: bool = False) -> PairwiseNet:
-        """Cast encoder and decoder weights to ``dtype`` in place; the heads stay float32 (as
+        """Mixed precision in place: the encoder's and decoder's linear and conv weights in
+        ``dtype``, their norms and the residual stream float32
+        (:func:`~mono3r.models.layers.half_precision_matmuls_`); the heads stay float32 (as
         upstream runs them) unless ``heads``. Faster and half the memory of autocast, which
         re-casts float32 weights on every call. Outputs are always float32."""
-        mods = [
-            *self.encoder_modules(),
-            self.decoder_embed,
-            self.dec_blocks,
-            self.dec_blocks2,
-            self.dec_norm,
-        ]
-        for m in mods + ([self.downstream_head1, self.downstream_head2] if heads else []):
-            m.to(dtype)
-        self.mask_token.data = self.mask_token.data.to(dtype)
+        for m in [*self.encoder_modules(), self.decoder_embed, self.dec_blocks, self.dec_blocks2, self.dec_norm]:
+            half_precision_matmuls_(m, dtype)
+        if heads:
+            self.downstream_head1.to(dtype)
+            self.downstream_head2.to(dtype)
         return self
 
     def num_parameters(self) -> int:

@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .precision import weight_dtype
 from .rope import RopeTable, apply_rope
 
 
@@ -15,7 +16,8 @@ def _heads(x: torch.Tensor, num_heads: int) -> torch.Tensor:
 
 
 class SelfAttention(nn.Module):
-    """``qkv`` is one Linear whose output is ``[q | k | v]``, heads contiguous inside each."""
+    """``qkv`` is one Linear whose output is ``[q | k | v]``, heads contiguous inside each.
+    Computes in the weights' dtype; returns the input's (see ``half_precision_matmuls_``)."""
 
     def __init__(self, dim: int, num_heads: int, qkv_bias: bool = True):
         super().__init__()
@@ -25,14 +27,18 @@ class SelfAttention(nn.Module):
 
     def forward(self, x: torch.Tensor, rope: RopeTable | None = None) -> torch.Tensor:
         b, n, c = x.shape
-        qkv = self.qkv(x).view(b, n, 3, self.num_heads, c // self.num_heads).permute(2, 0, 3, 1, 4)
+        qkv = (
+            self.qkv(x.to(weight_dtype(self.qkv)))
+            .view(b, n, 3, self.num_heads, c // self.num_heads)
+            .permute(2, 0, 3, 1, 4)
+        )
         if rope is not None:
             q, k = apply_rope(qkv[:2], rope).unbind(0)
             v = qkv[2]
         else:
             q, k, v = qkv.unbind(0)
         out = F.scaled_dot_product_attention(q, k, v)
-        return self.proj(out.transpose(1, 2).reshape(b, n, c))
+        return self.proj(out.transpose(1, 2).reshape(b, n, c)).to(x.dtype)
 
 
 class CrossAttention(nn.Module):
@@ -54,12 +60,14 @@ class CrossAttention(nn.Module):
         rope_y: RopeTable | None = None,
     ) -> torch.Tensor:
         b, n, c = x.shape
-        q = _heads(self.projq(x), self.num_heads)
-        k = _heads(self.projk(y), self.num_heads)
-        v = _heads(self.projv(y), self.num_heads)
+        dt = weight_dtype(self.projq)
+        q = _heads(self.projq(x.to(dt)), self.num_heads)
+        yd = y.to(dt)
+        k = _heads(self.projk(yd), self.num_heads)
+        v = _heads(self.projv(yd), self.num_heads)
         if rope_x is not None:
             q = apply_rope(q, rope_x)
         if rope_y is not None:
             k = apply_rope(k, rope_y)
         out = F.scaled_dot_product_attention(q, k, v)
-        return self.proj(out.transpose(1, 2).reshape(b, n, c))
+        return self.proj(out.transpose(1, 2).reshape(b, n, c)).to(x.dtype)

@@ -6,6 +6,7 @@ import torch
 from torch import nn
 
 from .attention import CrossAttention, SelfAttention
+from .precision import weight_dtype
 from .rope import RopeTable
 
 LN_EPS = 1e-6
@@ -16,7 +17,7 @@ def layer_norm(dim: int) -> nn.LayerNorm:
 
 
 class Mlp(nn.Module):
-    """``fc1 -> GELU (exact, erf) -> fc2``."""
+    """``fc1 -> GELU (exact, erf) -> fc2``, in the weights' dtype; output in the input's."""
 
     def __init__(self, dim: int, hidden: int):
         super().__init__()
@@ -25,7 +26,7 @@ class Mlp(nn.Module):
         self.fc2 = nn.Linear(hidden, dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.fc2(self.act(self.fc1(x)))
+        return self.fc2(self.act(self.fc1(x.to(weight_dtype(self.fc1))))).to(x.dtype)
 
 
 class EncoderBlock(nn.Module):
