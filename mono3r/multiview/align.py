@@ -277,6 +277,7 @@ def global_align(
     ones = torch.ones(n_views, n, dtype=dt, device=dev)
     basis = torch.stack([a, b, ones], dim=1)  # camera ray * focal, up to the focal: (V, 3, N)
     rho2 = a * a + b * b
+    one = torch.ones((), dtype=dt, device=dev)
 
     def world(depth, focal, R, t):
         scale = torch.stack([1 / focal, 1 / focal, torch.ones_like(focal)], 1)[:, :, None]
@@ -356,12 +357,13 @@ def global_align(
             Rt = R.transpose(1, 2)
             Z = torch.bmm(torch.cat([Rt, -rotate(t[:, None], Rt).transpose(1, 2)], 2), Yh)  # camera frame
             g = (1.0 / focal)[:, None]
-            q = a * Z[:, 0] + b * Z[:, 1]
-            new_depth = (g * q + Z[:, 2]) / (g * g * rho2 + 1)
+            q = torch.addcmul(a * Z[:, 0], b, Z[:, 1])
+            new_depth = torch.addcmul(Z[:, 2], g, q) / torch.addcmul(one, g * g, rho2)
             depth = torch.where(W > 0, new_depth, depth)
             if known_focals is None:
-                num = (W * depth * depth * rho2).sum(1)
-                den = (W * depth * q).sum(1)
+                wd = W * depth
+                num = torch.linalg.vecdot(wd, depth * rho2)
+                den = torch.linalg.vecdot(wd, q)
                 focal = torch.where(den > 0, num / den.clamp_min(1e-12), focal).clamp(*focal_range)
         # 4. scale gauge (the objective does not depend on it)
         if known_cam2world is None:

@@ -84,7 +84,7 @@ def run_pairs(
 
     # 1. monocular branch (Mono3R only), every image
     mono, mono_dim = None, 0
-    if staged and model.load_monocular is not None or isinstance(model, Mono3R):
+    if (staged and model.load_monocular is not None) or isinstance(model, Mono3R):
         monocular = load("monocular", model.load_monocular) if staged else model.monocular.to(device).eval()
         mono_dim = Mono3R.mono_feature_dim(monocular)
         t0 = time.perf_counter()
