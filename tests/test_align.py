@@ -105,3 +105,15 @@ def test_min_conf_and_disconnected_graph():
         global_align(sub, n_views=5)
     res = global_align(pairs, iters=2, min_conf=2.0)
     assert torch.isfinite(res.pts3d).all()
+
+
+def test_known_focals_only_and_known_poses_only():
+    depth, K, c2w = _scene(seed=7)
+    pairs = _pairs(depth, K, c2w, seed=7)
+    res = global_align(pairs, iters=10, known_focals=torch.full((5,), 30.0))
+    rot, cerr, _ = _pose_errors(res, c2w)
+    assert torch.equal(res.focals, torch.full((5,), 30.0)) and rot < 0.1 and cerr < 2e-3
+    res = global_align(pairs, iters=10, known_cam2world=c2w.float())
+    torch.testing.assert_close(res.cam2world, c2w.float())
+    assert ((res.focals.double() - 30).abs() / 30).max() < 1e-3
+    assert (res.depth.double() - depth).abs().max() / depth.max() < 1e-3

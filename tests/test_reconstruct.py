@@ -87,11 +87,14 @@ def test_outputs_open_in_their_readers(reconstruction):
     assert [im["name"] for im in imgs] == [f"im{k}.png" for k in range(4)]
     for im, c in zip(imgs, cams):
         assert np.allclose(im["cam2world"], np.array(c["cam2world"]), atol=1e-6)
-    # depth PNGs: 16-bit with the scale in depth.json reproduce the scene's depth
+    # depth PNGs: 16-bit with the scale in depth.json reproduce the scene's depth (a PNG holds no
+    # negative values: depth behind the camera, which the random tiny models produce, is 0)
     meta = json.loads((out / "depth" / "depth.json").read_text())
-    png = np.asarray(PIL.Image.open(out / "depth" / "im0_depth.png")).astype(np.float64)
-    depth = png * meta["scale"]["im0_depth.png"]
-    assert np.abs(depth - scene.depth[0]).max() <= meta["scale"]["im0_depth.png"]
+    for k in range(4):
+        png = np.asarray(PIL.Image.open(out / "depth" / f"im{k}_depth.png")).astype(np.float64)
+        scale = meta["scale"][f"im{k}_depth.png"]
+        assert np.abs(png * scale - scene.depth[k].clip(min=0)).max() <= scale
+    assert (scene.depth > 0).any()
     for name in ("im0_depth_preview.png", "im0_conf.png", "im0_conf_preview.png"):
         assert PIL.Image.open(out / "depth" / name).size == (64, 48)
     html = (out / "viewer.html").read_text()

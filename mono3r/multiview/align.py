@@ -16,9 +16,12 @@ Solver. Instead of hundreds of Adam steps over all unknowns, each block has a cl
    units, a constant per pair, which leaves each pair's optimum unchanged;
 2. every image's target ``Y_v``: the weighted mean of ``T_e^-1(P_e,v)``, the exact minimiser
    over a free ``X_v``;
-3. every camera: a weighted rigid Procrustes fit of ``d * ray`` to ``Y_v`` gives ``(R_v, t_v)``;
-   in the camera frame, each pixel's depth and the image's focal are alternating
-   least-squares solutions;
+3. every camera: pose and focal by Levenberg-Marquardt on ``sum_p W |R (d_p ray_p) + t - Y_v|^2``
+   with each pixel's depth eliminated in closed form (:func:`_fit_cameras`; warm-started, one
+   step per iteration). Alternating Procrustes pose / depth / focal updates instead crawl
+   along the focal-versus-distance valley: 30 rounds per iteration left the focal at 0.016 %
+   and the camera centres at 0.049 % on ``ga_case_10v_224``, in 3.6 s, against 0.0075 % and
+   0.029 % in 2.8 s here;
 4. the world is rescaled so the pair scales have geometric mean 1 (a pure gauge choice).
 With ``robust`` (default), the non-squared distance of DUSt3R's objective is handled by
 iteratively re-weighted least squares (weights ``w / max(r, eps)``).
@@ -38,6 +41,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import roma
 import torch
 from tqdm.auto import tqdm
 
@@ -171,6 +175,99 @@ def _edge_sims(moments: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch
     return sim.s.float(), sim.R.float(), sim.t.float()
 
 
+def _fit_cameras(
+    Y: torch.Tensor,
+    W: torch.Tensor,
+    a: torch.Tensor,
+    b: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    focal: torch.Tensor,
+    steps: int,
+    fit_pose: bool,
+    fit_focal: bool,
+    focal_range: tuple[float, float],
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Cameras from per-view targets ``Y (V, 3, N)`` with weights ``W (V, N)``: minimise
+    ``sum_p W_p |R (d_p ray_p) + t - Y_p|^2`` over pose, focal and every pixel's depth, where
+    ``ray_p = (a_p / f, b_p / f, 1)`` (``a, b (V, N)``: pixel offsets from the principal point).
+
+    Depth has a closed form for any camera (the camera-frame target ``Z_p`` projected on the
+    pixel's ray), so it is eliminated; the 7 remaining unknowns per view (rotation as a right
+    perturbation, centre, inverse focal ``g``) take ``steps`` Levenberg-Marquardt steps on the
+    residuals ``r_p = P_p Z_p``, ``P_p = I - ray ray^T / |ray|^2``, from ``(R, t, focal)``. A
+    view keeps its camera when a step does not lower its cost. Returns ``(R, t, focal, depth)``.
+    """
+    nv, _, n = Y.shape
+    dt, dev = Y.dtype, Y.device
+    rho2 = a * a + b * b
+    Yh = torch.cat([Y, torch.ones_like(W)[:, None]], 1)
+    Wr = W.repeat(1, 3)[:, None]  # weights over the (coordinate, pixel) axis of the Jacobian
+    cols = ([0, 1, 2, 3, 4, 5] if fit_pose else []) + ([6] if fit_focal else [])
+    g = 1.0 / focal
+    lam = torch.full((nv,), 1e-4, dtype=dt, device=dev)
+
+    def evaluate(R, t, g):
+        Rt = R.transpose(1, 2)
+        Z = torch.bmm(torch.cat([Rt, -rotate(t[:, None], Rt).transpose(1, 2)], 2), Yh)  # camera frame
+        q = torch.addcmul(a * Z[:, 0], b, Z[:, 1])
+        nrm = torch.addcmul(torch.ones_like(rho2), (g * g)[:, None], rho2)  # |ray|^2
+        s = torch.addcmul(Z[:, 2], g[:, None], q)  # ray . Z
+        depth = s / nrm
+        ray = torch.stack([g[:, None] * a, g[:, None] * b, torch.ones_like(a)], 1)
+        r = Z - depth[:, None] * ray
+        return Z, q, s, nrm, depth, ray, r, (r.square().sum(1) * W).sum(1)
+
+    def jacobian(Z, q, s, nrm, ray, g) -> torch.Tensor:
+        """``(V, len(cols), 3N)``: d r / d (rotation, centre, g)."""
+        unit = ray / nrm.sqrt()[:, None]
+
+        def project(x):
+            return x - unit * (unit * x).sum(1, keepdim=True)
+
+        z0, z1, z2 = Z.unbind(1)
+        zero = torch.zeros_like(z0)
+        jac = {}
+        if fit_pose:
+            jac[0] = project(torch.stack([zero, z2, -z1], 1))  # r' = P (Z x e_k) for rotation k
+            jac[1] = project(torch.stack([-z2, zero, z0], 1))
+            jac[2] = project(torch.stack([z1, -z0, zero], 1))
+            for k in range(3):  # Z' = -e_k for a centre move along camera axis k: r' = -P e_k
+                jac[3 + k] = unit * unit[:, k : k + 1] - (torch.arange(3, device=dev) == k).to(dt)[None, :, None]
+        if fit_focal:
+            e = torch.stack([a, b, zero], 1)  # d ray / d g
+            jac[6] = (
+                ray * (2 * s * g[:, None] * rho2 / (nrm * nrm))[:, None]
+                - (q[:, None] * ray + s[:, None] * e) / nrm[:, None]
+            )
+        return torch.stack([jac[c] for c in cols], 1).reshape(nv, len(cols), 3 * n)
+
+    Z, q, s, nrm, depth, ray, r, cost = evaluate(R, t, g)
+    for _ in range(steps if cols else 0):
+        J = jacobian(Z, q, s, nrm, ray, g)
+        WJ = J * Wr
+        H = torch.bmm(WJ, J.transpose(1, 2))
+        grad = torch.bmm(WJ, r.reshape(nv, 3 * n, 1))[..., 0]
+        diag = torch.diag_embed(torch.diagonal(H, dim1=1, dim2=2).clamp_min(1e-12))
+        for _ in range(8):  # raise the damping of the views whose step did not pay off
+            step = torch.zeros(nv, 7, dtype=dt, device=dev)
+            step[:, cols] = -torch.linalg.solve(H + lam[:, None, None] * diag, grad)
+            R_new = R @ roma.rotvec_to_rotmat(step[:, :3])
+            t_new = t + rotate(step[:, None, 3:6], R)[:, 0]
+            g_new = (g + step[:, 6]).clamp(1 / focal_range[1], 1 / focal_range[0])
+            trial = evaluate(R_new, t_new, g_new)
+            better = trial[-1] <= cost
+            if bool(better.all()):
+                break
+            lam = torch.where(better, lam, lam * 10)
+        R = torch.where(better[:, None, None], R_new, R)
+        t = torch.where(better[:, None], t_new, t)
+        g = torch.where(better, g_new, g)
+        lam = torch.where(better, lam / 10, lam).clamp(1e-8, 1e8)
+        Z, q, s, nrm, depth, ray, r, cost = evaluate(R, t, g)
+    return R, t, 1.0 / g, depth
+
+
 def global_align(
     pairs: PairPredictions,
     n_views: int | None = None,
@@ -180,7 +277,7 @@ def global_align(
     known_cam2world: torch.Tensor | None = None,
     principal_points: torch.Tensor | None = None,
     robust: bool = True,
-    camera_rounds: int = 30,
+    camera_steps: int = 1,
     progress: bool = False,
 ) -> AlignResult:
     """Align ``pairs`` into one world. ``known_focals (V,)`` px and ``known_cam2world (V, 4, 4)``
@@ -276,8 +373,6 @@ def global_align(
     # ---- block-coordinate iterations, coordinates-first (V, 3, N) from here on ------------
     ones = torch.ones(n_views, n, dtype=dt, device=dev)
     basis = torch.stack([a, b, ones], dim=1)  # camera ray * focal, up to the focal: (V, 3, N)
-    rho2 = a * a + b * b
-    one = torch.ones((), dtype=dt, device=dev)
 
     def world(depth, focal, R, t):
         scale = torch.stack([1 / focal, 1 / focal, torch.ones_like(focal)], 1)[:, :, None]
@@ -338,33 +433,24 @@ def global_align(
             acc = C[sl.edge].permute(1, 0, 2).reshape(4, 4 * k) @ weighted[v].view(4 * k, n)
             W[v] = acc[3]
             Y[v] = acc[:3] / acc[3].clamp_min(1e-12) + c[:, None]
-        # 3. cameras: pose by Procrustes, then depth & focal in the camera frame (a few rounds:
-        # these blocks are coupled and cost V*N, not E*N)
-        WY = Y * W[:, None]
-        sw = W.sum(1).clamp_min(1e-12)
-        mean_y = WY.sum(2) / sw[:, None]
-        Yh = torch.cat([Y, ones[:, None]], 1)
-        for _ in range(camera_rounds):
-            if known_cam2world is None:
-                # Fit Y ~ R cam + t, cam = depth * (a / f, b / f, 1): sums over pixels as bmm.
-                db = basis * depth[:, None]
-                g3 = torch.stack([1 / focal, 1 / focal, torch.ones_like(focal)], 1)
-                cross = torch.bmm(WY, db.transpose(1, 2)) * g3[:, None, :]
-                mean_cam = torch.bmm(db, W[:, :, None])[..., 0] * g3 / sw[:, None]
-                cov = cross / sw[:, None, None] - mean_y[:, :, None] * mean_cam[:, None, :]
-                cam = sim3_from_moments(Moments(sw, mean_cam, mean_y, cov, torch.ones_like(sw)), with_scale=False)
-                R, t = cam.R, cam.t
-            Rt = R.transpose(1, 2)
-            Z = torch.bmm(torch.cat([Rt, -rotate(t[:, None], Rt).transpose(1, 2)], 2), Yh)  # camera frame
-            g = (1.0 / focal)[:, None]
-            q = torch.addcmul(a * Z[:, 0], b, Z[:, 1])
-            new_depth = torch.addcmul(Z[:, 2], g, q) / torch.addcmul(one, g * g, rho2)
-            depth = torch.where(W > 0, new_depth, depth)
-            if known_focals is None:
-                wd = W * depth
-                num = torch.linalg.vecdot(wd, depth * rho2)
-                den = torch.linalg.vecdot(wd, q)
-                focal = torch.where(den > 0, num / den.clamp_min(1e-12), focal).clamp(*focal_range)
+        # 3. cameras: pose, focal and depth per view, depth eliminated in closed form (cost V*N,
+        # not E*N); warm-started, so one Levenberg-Marquardt step per iteration after the first
+        R, t, f_new, d_new = _fit_cameras(
+            Y,
+            W,
+            a,
+            b,
+            R,
+            t,
+            focal,
+            5 * camera_steps if it == 0 else camera_steps,
+            fit_pose=known_cam2world is None,
+            fit_focal=known_focals is None,
+            focal_range=focal_range,
+        )
+        depth = torch.where(W > 0, d_new, depth)
+        if known_focals is None:
+            focal = f_new
         # 4. scale gauge (the objective does not depend on it)
         if known_cam2world is None:
             s = torch.exp(scales.log().mean())
