@@ -117,3 +117,28 @@ def test_known_focals_only_and_known_poses_only():
     torch.testing.assert_close(res.cam2world, c2w.float())
     assert ((res.focals.double() - 30).abs() / 30).max() < 1e-3
     assert (res.depth.double() - depth).abs().max() / depth.max() < 1e-3
+
+
+def test_camera_step_recovers_pose_and_focal_and_skips_empty_views():
+    """The Levenberg-Marquardt camera block: exact targets from a known camera are recovered
+    from a perturbed start; a view without weight keeps its camera."""
+    from mono3r.multiview.align import _fit_cameras
+
+    g = torch.Generator().manual_seed(0)
+    v, h, w, f = 3, 12, 16, 20.0
+    u, r = torch.meshgrid(torch.arange(w) + 0.5 - w / 2, torch.arange(h) + 0.5 - h / 2, indexing="xy")
+    a, b = u.flatten().repeat(v, 1), r.flatten().repeat(v, 1)
+    depth = 3 + torch.rand(v, h * w, generator=g)
+    R = roma.rotvec_to_rotmat(0.3 * torch.randn(v, 3, generator=g))
+    t = torch.randn(v, 3, generator=g)
+    cam = torch.stack([depth * a / f, depth * b / f, depth], 1)
+    Y = R @ cam + t[:, :, None]
+    W = torch.ones(v, h * w)
+    W[2] = 0
+    R0 = R @ roma.rotvec_to_rotmat(torch.full((v, 3), 0.02))
+    R1, t1, f1, d1 = _fit_cameras(Y, W, a, b, R0, t + 0.05, torch.full((v,), 23.0), 10, True, True, (2.0, 400.0))
+    torch.testing.assert_close(R1[:2], R[:2], atol=1e-4, rtol=0)
+    torch.testing.assert_close(t1[:2], t[:2], atol=1e-3, rtol=0)
+    torch.testing.assert_close(f1[:2], torch.full((2,), f), atol=1e-2, rtol=0)
+    torch.testing.assert_close(d1[:2], depth[:2], atol=1e-3, rtol=0)
+    assert torch.equal(R1[2], R0[2]) and torch.equal(f1[2], torch.tensor(23.0))

@@ -251,7 +251,9 @@ def _fit_cameras(
         diag = torch.diag_embed(torch.diagonal(H, dim1=1, dim2=2).clamp_min(1e-12))
         for _ in range(8):  # raise the damping of the views whose step did not pay off
             step = torch.zeros(nv, 7, dtype=dt, device=dev)
-            step[:, cols] = -torch.linalg.solve(H + lam[:, None, None] * diag, grad)
+            sol, info = torch.linalg.solve_ex(H + lam[:, None, None] * diag, grad)
+            # a singular system (a view without weight) takes no step
+            step[:, cols] = -torch.where((info == 0)[:, None] & sol.isfinite(), sol, torch.zeros_like(sol))
             R_new = R @ roma.rotvec_to_rotmat(step[:, :3])
             t_new = t + rotate(step[:, None, 3:6], R)[:, 0]
             g_new = (g + step[:, 6]).clamp(1 / focal_range[1], 1 / focal_range[0])
