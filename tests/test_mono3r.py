@@ -284,3 +284,44 @@ def test_half_precision_trunks_keep_float32_outputs():
     both = a.mask1 & b.mask1  # mask flips at the threshold zero a pixel in one run only
     assert (a.mask1 != b.mask1).float().mean() < 0.02
     assert (b.mono1 - a.mono1)[both].abs().max() / a.mono1[both].abs().max() < 5e-2
+
+
+def _naive_refiner(ref: Refiner, pts, mono, mono_feat, pair_feat, conf, image, is_ref_view, scale):
+    """The refinement as the module docstring states it, written plainly: concatenated inputs,
+    the ConvGRU's convs on ``[h, x]`` and a separate context conv."""
+    import torch.nn.functional as F
+
+    s = ref.cfg.stride
+    k = scale[:, None, None, None]
+    chw = lambda t: t.permute(0, 3, 1, 2)  # noqa: E731
+    flag = is_ref_view.to(pts.dtype)[:, None, None, None].expand(-1, 1, *pts.shape[1:3])
+    static = torch.cat([chw(mono / k), mono_feat, pair_feat, conf.clamp_min(1e-6).log()[:, None], image, flag], 1)
+    cond = ref.cond_encoder(static)
+    cz, cr, ch = ref.context(cond).chunk(3, 1)
+    h = torch.tanh(F.avg_pool2d(mono_feat, s))
+    cur, out = pts, []
+    for _ in range(ref.cfg.iters):
+        p = cur / k
+        x = torch.cat([cond, ref.point_encoder(chw(torch.cat([p, mono / k - p], -1)))], 1)
+        hx = torch.cat([h, x], 1)
+        z = torch.sigmoid(ref.gru.convz(hx) + cz)
+        r = torch.sigmoid(ref.gru.convr(hx) + cr)
+        h_tilde = torch.tanh(ref.gru.convh(torch.cat([r * h, x], 1)) + ch)
+        h = (1 - z) * h + z * h_tilde
+        cur = cur + F.pixel_shuffle(ref.delta_head(h), s).permute(0, 2, 3, 1) * k
+        out.append(cur)
+    return out
+
+
+def test_refiner_equals_its_plain_definition():
+    """Split first conv, per-view chunks, split gates and the folded context conv change the
+    arithmetic, not the function."""
+    torch.manual_seed(0)
+    ref = Refiner(RefinerConfig(pair_dim=16, mono_dim=64, cond_dim=16, point_dim=8, head_dim=16)).double()
+    _perturb(ref)
+    x = {k: (v.double() if v.is_floating_point() else v) for k, v in _refiner_inputs().items()}
+    with torch.no_grad():
+        ours = ref(**{**x, "pair_feat": x["pair_feat"].split(1)})
+        plain = _naive_refiner(ref, **x)
+    for a, b in zip(ours, plain, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)

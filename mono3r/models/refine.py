@@ -67,14 +67,19 @@ class ConvGRU(nn.Module):
         self.convr = nn.Conv2d(hidden + inp, hidden, 3, padding=1)
         self.convh = nn.Conv2d(hidden + inp, hidden, 3, padding=1)
 
+    def input_weights(self, start: int, channels: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Weight ``(3 * hidden, channels, 3, 3)`` and bias of the three gates' convs restricted
+        to input channels ``start .. start + channels`` of the input part, ``[z | r | h̃]``."""
+        lo, hi = self.hidden + start, self.hidden + start + channels
+        gates = (self.convz, self.convr, self.convh)
+        return torch.cat([g.weight[:, lo:hi] for g in gates]), torch.cat([g.bias for g in gates])
+
     def input_terms(self, x: torch.Tensor, start: int = 0, bias: bool = False) -> torch.Tensor:
         """The three gates' convs of ``x (B, C, h, w)``, input channels ``start .. start + C``
         of ``x``'s part of the gate input; plus the biases if ``bias``. ``(B, 3 * hidden, h, w)``
         in ``[z | r | h̃]`` order."""
-        lo, hi = self.hidden + start, self.hidden + start + x.shape[1]
-        gates = (self.convz, self.convr, self.convh)
-        w = torch.cat([g.weight[:, lo:hi] for g in gates])
-        return F.conv2d(x, w, torch.cat([g.bias for g in gates]) if bias else None, padding=1)
+        w, b = self.input_weights(start, x.shape[1])
+        return F.conv2d(x, w, b if bias else None, padding=1)
 
     def forward(self, h: torch.Tensor, x_terms: torch.Tensor) -> torch.Tensor:
         """``h (B, hidden, h, w)``; ``x_terms``: everything that does not depend on ``h`` (the
@@ -180,8 +185,10 @@ class Refiner(nn.Module):
         flag = is_ref_view.to(cond.dtype)[:, None, None, None]
         cond = cond + flag * first.weight[:, c0:].sum((1, 2, 3))[:, None, None]
         cond = self.cond_encoder[1:](cond)
-        # Context and the gates' conv of the (fixed) conditioning features: once, not per step.
-        fixed = self.context(cond) + self.gru.input_terms(cond, bias=True)
+        # Context and the gates' conv of the (fixed) conditioning features: once, not per step,
+        # and as one conv (both are 3x3 convs of ``cond`` that get summed: so are their weights).
+        wg, bg = self.gru.input_weights(0, cond.shape[1])
+        fixed = F.conv2d(cond, self.context.weight + wg, self.context.bias + bg, padding=1)
         mono_chunks = list(mono_feat) if isinstance(mono_feat, (list, tuple)) else [mono_feat]
         hidden = torch.tanh(_cat([F.avg_pool2d(c.to(dt), s) for c in mono_chunks]))
         out = []
@@ -197,7 +204,8 @@ class Refiner(nn.Module):
 
     def flops_per_view(self, h: int, w: int) -> int:
         """Multiply-adds x2 of the convolutions for one view at ``h x w`` (analytic, as
-        evaluated: the gates' conv of the conditioning features runs once, not per step)."""
+        evaluated: the gates' conv of the conditioning features is folded into the context
+        conv, which runs once, not per step)."""
         cfg = self.cfg
         px = (h // cfg.stride) * (w // cfg.stride)  # every conv's output is at the GRU resolution
 
@@ -208,7 +216,7 @@ class Refiner(nn.Module):
             return [c for c in seq if isinstance(c, nn.Conv2d)]
 
         gate = 2 * cfg.mono_dim * 9 * px  # per input channel, per gate
-        once = cost(*convs(self.cond_encoder), self.context) + 3 * gate * cfg.cond_dim
+        once = cost(*convs(self.cond_encoder), self.context)
         each = cost(*convs(self.point_encoder), *convs(self.delta_head)) + 3 * gate * (cfg.mono_dim + cfg.point_dim)
         return once + cfg.iters * each
 
