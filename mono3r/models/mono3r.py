@@ -86,14 +86,25 @@ def mono_num_tokens(h: int, w: int) -> int:
 class Mono3R(nn.Module):
     def __init__(self, pairwise: PairwiseNet, monocular: MoGeV1 | MoGeV2, refiner: Refiner | None = None):
         super().__init__()
-        if pairwise.cfg.head_type != "dpt":
-            raise ValueError("Mono3R needs a DPT-head pairwise network (the linear head has no feature map F_i)")
+        self.check_pairwise(pairwise)
         self.pairwise = pairwise
         self.monocular = monocular.eval().requires_grad_(False)
         mono_dim = self.mono_feature_dim(monocular)
         self.refiner = refiner or Refiner(RefinerConfig(pair_dim=pairwise.cfg.dpt_last_dim, mono_dim=mono_dim))
-        if self.refiner.cfg.pair_dim != pairwise.cfg.dpt_last_dim or self.refiner.cfg.mono_dim != mono_dim:
-            raise ValueError("refiner widths do not match the branches' feature widths")
+        self.check_refiner(self.refiner, pairwise, mono_dim)
+
+    @staticmethod
+    def check_pairwise(pairwise: PairwiseNet) -> None:
+        if pairwise.cfg.head_type != "dpt":
+            raise ValueError("Mono3R needs a DPT-head pairwise network (the linear head has no feature map F_i)")
+
+    @staticmethod
+    def check_refiner(refiner: Refiner, pairwise: PairwiseNet, mono_dim: int, source: str = "") -> None:
+        """``source``: where the refiner came from (a file name), for the error message."""
+        if refiner.cfg.pair_dim != pairwise.cfg.dpt_last_dim or refiner.cfg.mono_dim != mono_dim:
+            raise ValueError(
+                f"{source + ': ' if source else ''}refiner widths do not match the branches' feature widths"
+            )
 
     @staticmethod
     def mono_feature_dim(m) -> int:

@@ -20,20 +20,23 @@ def load_model(checkpoint, mono=None) -> PairwiseNet | Mono3R:
     """A Mono3R checkpoint (ours), or a DUSt3R checkpoint (+ optional MoGe one: fresh refiner)."""
     from ..checkpoints import load_pairwise
 
-    if _is_mono3r_file(checkpoint):
-        if mono is not None:
-            raise ValueError(f"{checkpoint} is a Mono3R checkpoint with its own monocular branch; drop --mono")
+    if _is_mono3r_file(checkpoint, mono):
         return Mono3R.load(checkpoint)
     if mono is not None:
         return Mono3R.from_checkpoints(pairwise=checkpoint, monocular=mono)
     return load_pairwise(checkpoint)
 
 
-def _is_mono3r_file(checkpoint) -> bool:
+def _is_mono3r_file(checkpoint, mono=None) -> bool:
+    """True for our Mono3R format (from the header); such a file brings its own monocular
+    branch, so a separate ``mono`` checkpoint is an error."""
     from ..checkpoints.dust3r import detect_format
     from ..checkpoints.state_dict import ours_kind
 
-    return detect_format(checkpoint) == "ours" and ours_kind(checkpoint) == "mono3r"
+    own = detect_format(checkpoint) == "ours" and ours_kind(checkpoint) == "mono3r"
+    if own and mono is not None:
+        raise ValueError(f"{checkpoint} is a Mono3R checkpoint with its own monocular branch; drop --mono")
+    return own
 
 
 def staged_model(
@@ -50,9 +53,7 @@ def staged_model(
     from ..checkpoints import load_monocular, load_pairwise
     from ..checkpoints.mono3r import load_mono3r_part
 
-    own = _is_mono3r_file(checkpoint)
-    if own and mono is not None:
-        raise ValueError(f"{checkpoint} is a Mono3R checkpoint with its own monocular branch; drop --mono")
+    own = _is_mono3r_file(checkpoint, mono)
 
     def prepare(module):
         if isinstance(module, PairwiseNet):
@@ -71,8 +72,8 @@ def staged_model(
         net = load_mono3r_part(checkpoint, "pairwise") if own else load_pairwise(checkpoint)
         if check_pairwise is not None:
             check_pairwise(net)
-        if (own or mono is not None) and net.cfg.head_type != "dpt":
-            raise ValueError("Mono3R needs a DPT-head pairwise network (the linear head has no feature map F_i)")
+        if own or mono is not None:
+            Mono3R.check_pairwise(net)
         return prepare(net)
 
     def monocular():
@@ -81,8 +82,7 @@ def staged_model(
     def refiner(net: PairwiseNet, mono_dim: int) -> Refiner:
         if own:
             ref = load_mono3r_part(checkpoint, "refiner")
-            if ref.cfg.pair_dim != net.cfg.dpt_last_dim or ref.cfg.mono_dim != mono_dim:
-                raise ValueError(f"{checkpoint}: refiner widths do not match the branches' feature widths")
+            Mono3R.check_refiner(ref, net, mono_dim, source=str(checkpoint))
         else:
             ref = Refiner(RefinerConfig(pair_dim=net.cfg.dpt_last_dim, mono_dim=mono_dim))
         return prepare(ref)
