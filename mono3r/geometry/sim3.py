@@ -40,12 +40,6 @@ class Sim3(NamedTuple):
         out = self.s[:, None, None] * rotate(flat, self.R) + self.t[:, None]
         return out.reshape(x.shape)
 
-    def inverse_apply(self, y: torch.Tensor) -> torch.Tensor:
-        """The inverse map ``x = R^T (y - t) / s`` on ``(B, ..., 3)``."""
-        b = y.shape[0]
-        flat = rotate(y.reshape(b, -1, 3) - self.t[:, None], self.R.transpose(1, 2))
-        return (flat / self.s[:, None, None]).reshape(y.shape)
-
 
 class Moments(NamedTuple):
     """Weighted first and second moments of a correspondence set ``x -> y`` (weights normalised).

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import functools
 import gc
 
 import torch
@@ -67,7 +68,9 @@ def weights_in_own_pages(threshold: int = 1 << 20, after: int = 32 << 20):
 _M_MMAP_THRESHOLD = -3  # glibc mallopt parameter
 
 
+@functools.cache
 def _libc():
+    # find_library runs ldconfig: look it up once per process
     name = ctypes.util.find_library("c")
     try:
         lib = ctypes.CDLL(name) if name else None

@@ -266,7 +266,8 @@ def _fit_cameras(
         t = torch.where(better[:, None], t_new, t)
         g = torch.where(better, g_new, g)
         lam = torch.where(better, lam / 10, lam).clamp(1e-8, 1e8)
-        Z, q, s, nrm, depth, ray, r, cost = evaluate(R, t, g)
+        # every view accepted (the usual case): the trial already is the new state
+        Z, q, s, nrm, depth, ray, r, cost = trial if bool(better.all()) else evaluate(R, t, g)
     return R, t, 1.0 / g, depth
 
 
@@ -394,7 +395,8 @@ def global_align(
         # 1. pair Sim(3)s, world -> pair frame (closed form, every pair at once): weighted sums
         # as matrix products over pixels, world shifted by its centroid for float32 accuracy.
         c = X.mean((0, 2))
-        xa = torch.cat([X - c[:, None], ones[:, None], (X - c[:, None]).square().sum(1, keepdim=True)], 1)
+        xc = X - c[:, None]
+        xa = torch.cat([xc, ones[:, None], xc.square().sum(1, keepdim=True)], 1)
         moments = torch.zeros(n_edges, 4, 5, dtype=dt, device=dev)
         for v, sl in enumerate(slots):
             k = len(sl.edge)
