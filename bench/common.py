@@ -6,17 +6,20 @@ import contextlib
 import copy
 import statistics
 import time
+from dataclasses import dataclass
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from mono3r.models.cpu_inference import optimize_for_cpu_inference_
 
-MODES = ("fp32", "fp32-cpu", "bf16-autocast", "bf16-weights", "bf16-cpu")
+MODES = ("fp32", "fp32-cpu", "bf16-autocast", "bf16-weights", "bf16-cpu", "bf16-cpu-heads")
 MODE_HELP = (
     "fp32: plain eager; fp32-cpu: + optimize_for_cpu_inference_ (packed GEMM weights, channels-last "
     "convs; what mono3r reconstruct/eval use on CPU); bf16-autocast: torch.autocast; bf16-weights: "
-    "half_precision_ (transformer weights cast once); bf16-cpu: half_precision_ + optimize_for_cpu_inference_"
+    "half_precision_ (transformer weights cast once); bf16-cpu: half_precision_ + optimize_for_cpu_inference_ "
+    "(--dtype bf16); bf16-cpu-heads: half_precision_(heads=True) + optimize_for_cpu_inference_ (--dtype bf16 "
+    "--half-heads)"
 )
 
 
@@ -25,8 +28,8 @@ def model_variants(model: torch.nn.Module, modes=MODES):
     for mode in modes:
         m = model if mode in ("fp32", "bf16-autocast") else copy.deepcopy(model)
         if mode.startswith("bf16-") and mode != "bf16-autocast":
-            m.half_precision_(torch.bfloat16)
-        if mode.endswith("-cpu"):
+            m.half_precision_(torch.bfloat16, heads=mode.endswith("-heads"))
+        if "-cpu" in mode:
             optimize_for_cpu_inference_(m)
         ctx = (
             (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if mode == "bf16-autocast" else contextlib.nullcontext
@@ -74,10 +77,38 @@ def print_machine(threads: int) -> dict:
     return rates
 
 
-def rate_line(rates: dict, mode: str, achieved: float) -> str:
-    kind = "fp32" if mode.startswith("fp32") else "bf16"
-    sq, vit = rates[(kind, "square")], rates[(kind, "vit")]
-    return f"= {100 * achieved / sq:5.1f}% of {kind} square matmul, {100 * achieved / vit:5.1f}% of ViT-shaped"
+@dataclass
+class Interleaved:
+    """Per-round model time and matmul rates (see :func:`interleaved`)."""
+
+    seconds: list[float]
+    square: list[float]  # GFLOP/s of the square matmul measured right before each round
+    vit: list[float]  # GFLOP/s of the ViT-shaped matmul, likewise
+
+    def line(self, flops: float, kind: str) -> str:
+        sec = statistics.median(self.seconds)
+        sq = [flops / t / 1e9 / r for t, r in zip(self.seconds, self.square)]
+        vit = [flops / t / 1e9 / r for t, r in zip(self.seconds, self.vit)]
+        return (
+            f"{sec:6.3f} s  {flops / 1e9:6.1f} GFLOP  {flops / sec / 1e9:6.1f} GFLOP/s = "
+            f"{100 * statistics.median(sq):5.1f}% [{100 * min(sq):.0f}-{100 * max(sq):.0f}] of {kind} square matmul "
+            f"({statistics.median(self.square):.0f}), {100 * statistics.median(vit):5.1f}% of ViT-shaped "
+            f"({statistics.median(self.vit):.0f})"
+        )
+
+
+def interleaved(fn, dtype: torch.dtype, rounds: int = 3, reps: int = 3) -> Interleaved:
+    """Time ``fn`` in ``rounds`` rounds, measuring the matmul rates in ``dtype`` right before
+    each: on a shared machine the rate drifts by 10-20 % within minutes, so each model time is
+    compared with the rate measured beside it (:meth:`Interleaved.line` prints the median
+    ratio and its range over rounds)."""
+    fn()
+    out = Interleaved([], [], [])
+    for _ in range(rounds):
+        out.square.append(matmul_gflops(dtype))
+        out.vit.append(matmul_gflops(dtype, n=4096, m=392, k=1024, reps=20))
+        out.seconds.append(timeit(fn, reps=reps, warmup=0))
+    return out
 
 
 def timeit(fn, reps: int = 3, warmup: int = 1) -> float:

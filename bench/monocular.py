@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 
 import torch
-from common import MODE_HELP, MODES, count_flops, model_variants, print_machine, rate_line, rel_err, rel_l2, timeit
+from common import MODE_HELP, MODES, count_flops, interleaved, model_variants, print_machine, rel_err, rel_l2
 
 from mono3r.models.monocular import MoGeV1
 
@@ -31,14 +31,15 @@ VITL_V1 = dict(
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--reps", type=int, default=3, help="timed runs per round")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds, each after its own matmul-rate measurement")
     ap.add_argument("--skip-default", action="store_true", help="only the 224x224 / 256-token case")
     ap.add_argument("--modes", default=",".join(MODES), help=MODE_HELP)
     args = ap.parse_args()
     modes = args.modes.split(",")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    rates = print_machine(args.threads)
+    print_machine(args.threads)
     model = MoGeV1(**VITL_V1).eval()
     x = torch.rand(1, 3, 224, 224)
     cases = [("224x224, 256 tokens", 256)]
@@ -55,14 +56,12 @@ def main():
                 with torch.inference_mode(), ctx():
                     return model_m(x, tokens)
 
-            flops = flops_of[tokens]
-            sec = timeit(run, reps=args.reps if tokens <= 256 else 1)
+            kind = "fp32" if mode.startswith("fp32") else "bf16"
+            dtype = torch.float32 if kind == "fp32" else torch.bfloat16
+            small = tokens <= 256
+            timing = interleaved(run, dtype, args.rounds if small else 1, args.reps if small else 1)
             res[(mode, name)] = run()
-            rate = flops / sec / 1e9
-            print(
-                f"{name:32s} {mode:13s}: {sec:7.3f} s  {flops / 1e9:7.1f} GFLOP  {rate:6.1f} GFLOP/s "
-                f"{rate_line(rates, mode, rate)}"
-            )
+            print(f"{name:32s} {mode:14s}: {timing.line(flops_of[tokens], kind)}")
     for name, _ in cases:
         for mode in modes[1:] if "fp32" in modes else []:
             a, b = res[(mode, name)], res[("fp32", name)]

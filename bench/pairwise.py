@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 
 import torch
-from common import MODE_HELP, MODES, count_flops, model_variants, print_machine, rate_line, rel_err, rel_l2, timeit
+from common import MODE_HELP, MODES, count_flops, interleaved, model_variants, print_machine, rel_err, rel_l2
 
 from mono3r.models import PairwiseConfig, PairwiseNet
 
@@ -24,13 +24,14 @@ CASES = [
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--reps", type=int, default=3, help="timed runs per round")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds, each after its own matmul-rate measurement")
     ap.add_argument("--modes", default=",".join(MODES), help=MODE_HELP)
     ap.add_argument("--cases", default="0,1", help="0: 224 linear, 1: 512x384 dpt")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    rates = print_machine(args.threads)
+    print_machine(args.threads)
     modes = args.modes.split(",")
     for case in args.cases.split(","):
         name, kw, (h, w) = CASES[int(case)]
@@ -46,13 +47,11 @@ def main():
                 with torch.inference_mode(), ctx():
                     return net(x1, x2)
 
-            sec = timeit(run, reps=args.reps)
+            kind = "fp32" if mode.startswith("fp32") else "bf16"
+            dtype = torch.float32 if kind == "fp32" else torch.bfloat16
+            timing = interleaved(run, dtype, args.rounds, args.reps)
             results[mode] = run()
-            rate = flops / sec / 1e9
-            print(
-                f"{name:46s} {mode:13s}: {sec:6.3f} s/pair  {flops / 1e9:6.1f} GFLOP  {rate:6.1f} GFLOP/s "
-                f"{rate_line(rates, mode, rate)}"
-            )
+            print(f"{name:46s} {mode:14s}: {timing.line(flops, kind)}")
         for mode in modes[1:] if "fp32" in modes else []:
             a, b = results[mode], results["fp32"]
             print(

@@ -197,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument(
         "--half-heads",
         action="store_true",
-        help="with --dtype bf16/fp16: run the pairwise heads and the refiner in it too (faster)",
+        help="with --dtype bf16/fp16: run both branches' heads and the refiner in it too (faster)",
     )
     rec.add_argument("--batch-size", type=int, default=4)
     rec.add_argument("--quiet", action="store_true", help="no progress bars")

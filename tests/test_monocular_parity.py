@@ -247,3 +247,27 @@ def test_our_format_round_trip(tmp_path, version):
     x = _images()["L"]
     with torch.no_grad():
         assert torch.equal(model(x, 40).points, again(x, 40).points)
+
+
+@pytest.mark.parametrize("version", [1, 2])
+@pytest.mark.parametrize("heads", [False, True])
+def test_half_precision_outputs_float32_and_close(version, heads):
+    """bf16 backbone (and with ``heads``, bf16 conv heads): every output stays float32 and near
+    the fp32 forward; the heads' weights change dtype only when asked."""
+    model, x = _model(version), _images()["A"]
+    with torch.no_grad():
+        ref = model(x, NUM_TOKENS["A"])
+        model.half_precision_(torch.bfloat16, heads=heads)
+        out = model(x, NUM_TOKENS["A"])
+    backbone = model.backbone_module()
+    assert backbone.blocks[0].mlp.fc1.weight.dtype == torch.bfloat16
+    assert backbone.blocks[0].norm1.weight.dtype == torch.float32
+    head_convs = [m for h in model.head_modules() for m in h.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert head_convs and {m.weight.dtype for m in head_convs} == {torch.bfloat16 if heads else torch.float32}
+    for name in ("points", "mask", "feature", "normal", "metric_scale"):
+        a, b = getattr(out, name), getattr(ref, name)
+        if b is None:
+            continue
+        assert a.dtype == torch.float32, name
+        # measured on these tiny models: <= 4.4e-3 with fp32 heads, <= 2.6e-2 (v2 normal) with bf16 heads
+        assert (a - b).abs().max() / b.abs().max() < (4e-2 if heads else 1.5e-2), name

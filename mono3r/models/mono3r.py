@@ -135,11 +135,11 @@ class Mono3R(nn.Module):
         return load_mono3r(path).to(device)
 
     def half_precision_(self, dtype: torch.dtype = torch.bfloat16, heads: bool = False) -> Mono3R:
-        """Transformer weights of both branches in ``dtype``; the monocular head stays float32,
-        and so do the pairwise heads and the refiner unless ``heads`` (they are most of the
-        per-pair cost once the transformers run in half precision)."""
+        """Transformer weights of both branches in ``dtype``; the heads of both branches and the
+        refiner stay float32 unless ``heads`` (they are most of the cost once the transformers
+        run in half precision)."""
         self.pairwise.half_precision_(dtype, heads=heads)
-        self.monocular.half_precision_(dtype)
+        self.monocular.half_precision_(dtype, heads=heads)
         if heads:
             self.refiner.half_precision_(dtype)
         return self

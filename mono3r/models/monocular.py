@@ -100,11 +100,23 @@ class MonocularBase(nn.Module):
     num_tokens_range: tuple[int, int]
     version: int
 
-    def half_precision_(self, dtype: torch.dtype = torch.bfloat16):
-        """Mixed precision for the DINOv2 backbone, in place: linear and conv weights in
-        ``dtype``, norms, tokens and the residual stream float32
-        (:func:`~mono3r.models.layers.half_precision_matmuls_`). The conv heads stay float32."""
-        half_precision_matmuls_(self.backbone if self.version == 1 else self.encoder.backbone, dtype)
+    def backbone_module(self) -> nn.Module:
+        raise NotImplementedError
+
+    def head_modules(self) -> list[nn.Module]:
+        """Everything after the backbone: projections, conv heads (and v2's scale MLP)."""
+        raise NotImplementedError
+
+    def half_precision_(self, dtype: torch.dtype = torch.bfloat16, heads: bool = False):
+        """Mixed precision, in place. The DINOv2 backbone's linear and conv weights go to
+        ``dtype``, its norms, tokens and residual stream stay float32
+        (:func:`~mono3r.models.layers.half_precision_matmuls_`). The conv heads stay float32
+        unless ``heads``: then they run wholly in ``dtype`` (5-6x faster convs on CPUs with
+        AMX; ``bench/monocular.py`` prints the difference). Outputs are always float32."""
+        half_precision_matmuls_(self.backbone_module(), dtype)
+        if heads:
+            for m in self.head_modules():
+                m.to(dtype)
         return self
 
     def tokens_for_level(self, resolution_level: int) -> int:
@@ -274,6 +286,12 @@ class MoGeV1(MonocularBase):
         self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1))
         self.register_buffer("image_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1))
 
+    def backbone_module(self) -> nn.Module:
+        return self.backbone
+
+    def head_modules(self) -> list[nn.Module]:
+        return [self.head]
+
     def preprocess(self, image: torch.Tensor, num_tokens: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns ``(backbone input (B,3,14h,14w), normalised resized image)``; the head works
         at the resized image's size. Sizes are truncated, not rounded, as upstream."""
@@ -293,7 +311,7 @@ class MoGeV1(MonocularBase):
         points = F.interpolate(points.float(), (h, w), mode="bilinear", align_corners=False)
         mask = F.interpolate(mask.float(), (h, w), mode="bilinear", align_corners=False)
         points = remap_points(points.permute(0, 2, 3, 1), self.remap_output)
-        return MonocularOutput(points=points, mask=mask[:, 0], feature=tap)
+        return MonocularOutput(points=points, mask=mask[:, 0], feature=tap.float())
 
 
 # --------------------------------------------------------------------------------------- v2
@@ -433,6 +451,13 @@ class MoGeV2(MonocularBase):
         if scale_head is not None:
             self.scale_head = MLP(**scale_head)
 
+    def backbone_module(self) -> nn.Module:
+        return self.encoder.backbone
+
+    def head_modules(self) -> list[nn.Module]:
+        names = ("neck", "points_head", "mask_head", "normal_head", "scale_head")
+        return [self.encoder.output_projections, *(getattr(self, n) for n in names if hasattr(self, n))]
+
     @staticmethod
     def token_grid(h: int, w: int, num_tokens) -> tuple[int, int]:
         aspect = w / h
@@ -454,17 +479,19 @@ class MoGeV2(MonocularBase):
         outs = {}
         for name in ("points_head", "normal_head", "mask_head"):
             head = getattr(self, name, None)
-            raw = head(neck)[-1] if head is not None else None
-            outs[name] = F.interpolate(raw, (h, w), mode="bilinear", align_corners=False) if raw is not None else None
+            if head is None:
+                outs[name] = None
+                continue
+            outs[name] = F.interpolate(head(neck)[-1].float(), (h, w), mode="bilinear", align_corners=False)
         points = outs["points_head"]
         points = remap_points(points.permute(0, 2, 3, 1), self.remap_output) if points is not None else None
         normal = outs["normal_head"]
         normal = F.normalize(normal.permute(0, 2, 3, 1), dim=-1) if normal is not None else None
         mask = outs["mask_head"]
         mask = mask[:, 0].sigmoid() if mask is not None else None
-        scale = self.scale_head(cls_token)[:, 0].exp() if hasattr(self, "scale_head") else None
+        scale = self.scale_head(cls_token)[:, 0].float().exp() if hasattr(self, "scale_head") else None
         return MonocularOutput(
-            points=points, mask=mask, feature=neck[self.feature_level], normal=normal, metric_scale=scale
+            points=points, mask=mask, feature=neck[self.feature_level].float(), normal=normal, metric_scale=scale
         )
 
 

@@ -63,7 +63,7 @@ def staged_model(
             if half is not None and half_heads:
                 module.half_precision_(half)
         elif half is not None:
-            module.half_precision_(half)
+            module.half_precision_(half, heads=half_heads)
         if cpu:
             optimize_for_cpu_inference_(module)
         return module
