@@ -14,12 +14,16 @@ from torch.utils.flop_counter import FlopCounterMode
 from mono3r.models.cpu_inference import optimize_for_cpu_inference_
 
 MODES = ("fp32", "fp32-cpu", "bf16-autocast", "bf16-weights", "bf16-cpu", "bf16-cpu-heads")
+# Opt-in (--modes): torch.compile with inductor's freezing pass. Each costs a 40-90 s compile
+# on 2 cores; they show how much of the gap to the matmul rate elementwise fusion closes.
+COMPILE_MODES = ("fp32-compile", "bf16-compile-heads")
 MODE_HELP = (
     "fp32: plain eager; fp32-cpu: + optimize_for_cpu_inference_ (packed GEMM weights, channels-last "
     "convs; what mono3r reconstruct/eval use on CPU); bf16-autocast: torch.autocast; bf16-weights: "
     "half_precision_ (transformer weights cast once); bf16-cpu: half_precision_ + optimize_for_cpu_inference_ "
     "(--dtype bf16); bf16-cpu-heads: half_precision_(heads=True) + optimize_for_cpu_inference_ (--dtype bf16 "
-    "--half-heads)"
+    "--half-heads); opt-in: fp32-compile, bf16-compile-heads (torch.compile, inductor freezing; the first "
+    "call's time includes the compile)"
 )
 
 
@@ -31,6 +35,8 @@ def model_variants(model: torch.nn.Module, modes=MODES):
             m.half_precision_(torch.bfloat16, heads=mode.endswith("-heads"))
         if "-cpu" in mode:
             optimize_for_cpu_inference_(m)
+        if "-compile" in mode:
+            m = torch.compile(m, options={"freezing": True})
         ctx = (
             (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if mode == "bf16-autocast" else contextlib.nullcontext
         )
@@ -56,13 +62,31 @@ def matmul_gflops(
     return 2 * m * k * n / statistics.median(times) / 1e9
 
 
+def cold_weight_gflops(dtype: torch.dtype, layers: int = 24, rows: int = 392, reps: int = 3) -> float:
+    """GFLOP/s of ViT-L's ``1024 -> 4096`` linear over ``layers`` distinct weights in turn, as a
+    network runs them: each weight comes from memory once per pass instead of from cache."""
+    x = torch.randn(rows, 1024).to(dtype)
+    ws = [torch.randn(4096, 1024).to(dtype) for _ in range(layers)]
+    with torch.inference_mode():
+
+        def run():
+            for w in ws:
+                torch.nn.functional.linear(x, w)
+
+        sec = timeit(run, reps=reps)
+    return 2 * rows * 1024 * 4096 * layers / sec / 1e9
+
+
 def machine_rates() -> dict:
-    """fp32 / bf16 matmul rates: square 2048^3, and ViT-L-shaped (392 tokens x 1024 -> 4096)."""
+    """fp32 / bf16 matmul rates: square 2048^3, ViT-L-shaped (392 tokens x 1024 -> 4096) with one
+    cached weight, and the same over 24 distinct weights (:func:`cold_weight_gflops`)."""
     return {
         ("fp32", "square"): matmul_gflops(torch.float32),
         ("bf16", "square"): matmul_gflops(torch.bfloat16),
         ("fp32", "vit"): matmul_gflops(torch.float32, n=4096, m=392, k=1024, reps=20),
         ("bf16", "vit"): matmul_gflops(torch.bfloat16, n=4096, m=392, k=1024, reps=20),
+        ("fp32", "cold"): cold_weight_gflops(torch.float32),
+        ("bf16", "cold"): cold_weight_gflops(torch.bfloat16),
     }
 
 
@@ -71,8 +95,9 @@ def print_machine(threads: int) -> dict:
     rates = machine_rates()
     print(
         f"threads={threads}  matmul GFLOP/s: fp32 square {rates[('fp32', 'square')]:.0f}, ViT-shaped "
-        f"{rates[('fp32', 'vit')]:.0f}; bf16 square {rates[('bf16', 'square')]:.0f}, ViT-shaped "
-        f"{rates[('bf16', 'vit')]:.0f}"
+        f"{rates[('fp32', 'vit')]:.0f} (24 distinct weights: {rates[('fp32', 'cold')]:.0f}); bf16 square "
+        f"{rates[('bf16', 'square')]:.0f}, ViT-shaped {rates[('bf16', 'vit')]:.0f} (24 distinct weights: "
+        f"{rates[('bf16', 'cold')]:.0f})"
     )
     return rates
 
@@ -81,6 +106,7 @@ def print_machine(threads: int) -> dict:
 class Interleaved:
     """Per-round model time and matmul rates (see :func:`interleaved`)."""
 
+    first: float  # the untimed first call (for compiled modes: includes the compile)
     seconds: list[float]
     square: list[float]  # GFLOP/s of the square matmul measured right before each round
     vit: list[float]  # GFLOP/s of the ViT-shaped matmul, likewise
@@ -94,7 +120,7 @@ class Interleaved:
             f"{100 * statistics.median(sq):5.1f}% [{100 * min(sq):.0f}-{100 * max(sq):.0f}] of {kind} square matmul "
             f"({statistics.median(self.square):.0f}), {100 * statistics.median(vit):5.1f}% of ViT-shaped "
             f"({statistics.median(self.vit):.0f})"
-        )
+        ) + (f"; first call {self.first:.1f} s" if self.first > 3 * sec else "")
 
 
 def interleaved(fn, dtype: torch.dtype, rounds: int = 3, reps: int = 3) -> Interleaved:
@@ -102,8 +128,9 @@ def interleaved(fn, dtype: torch.dtype, rounds: int = 3, reps: int = 3) -> Inter
     each: on a shared machine the rate drifts by 10-20 % within minutes, so each model time is
     compared with the rate measured beside it (:meth:`Interleaved.line` prints the median
     ratio and its range over rounds)."""
+    t = time.perf_counter()
     fn()
-    out = Interleaved([], [], [])
+    out = Interleaved(time.perf_counter() - t, [], [], [])
     for _ in range(rounds):
         out.square.append(matmul_gflops(dtype))
         out.vit.append(matmul_gflops(dtype, n=4096, m=392, k=1024, reps=20))
