@@ -89,7 +89,7 @@ def main():
     ap.add_argument("--reencode-pairs", type=int, default=6)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument(
-        "--half-heads", action="store_true", help="with --dtype bf16: pairwise heads and refiner in bf16 too"
+        "--half-heads", action="store_true", help="with --dtype bf16: both branches' heads and the refiner in bf16 too"
     )
     ap.add_argument("--plain", action="store_true", help="skip optimize_for_cpu_inference_ (what reconstruct does)")
     ap.add_argument("--whole", action="store_true", help="whole model in memory instead of a StagedModel")
@@ -103,8 +103,8 @@ def main():
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     print(
-        f"{args.dtype}{' + bf16 pairwise heads and refiner' if args.half_heads else ''} (bf16 = transformer "
-        f"weights in bf16, monocular head fp32); {'whole model' if args.whole else 'staged'}; batch {args.batch_size}; "
+        f"{args.dtype}{' + bf16 heads (both branches) and refiner' if args.half_heads else ''} (bf16 = transformer "
+        f"weights in bf16, heads fp32); {'whole model' if args.whole else 'staged'}; batch {args.batch_size}; "
         f"peak RSS at start {peak_rss_gb():.2f} GB"
     )
     images = torch.rand(args.views, 3, 224, 224) * 2 - 1
@@ -133,10 +133,19 @@ def main():
     ga = time.perf_counter() - t
     print(f"global alignment (default 14 iterations): {ga:.1f} s; peak RSS {peak_rss_gb():.2f} GB")
     print(f"end to end (cached inference + alignment): {cached + ga:.1f} s; peak RSS {peak_rss_gb():.2f} GB")
-    # Upstream's way: both images encoded again for every pair (measured on a subset).
     del pred
     gc.collect()
-    model = model if args.whole else whole(args)
+    if args.reencode_pairs > 0:
+        reencode_per_pair(args, model if args.whole else whole(args), images, pairs, cached)
+    if args.errors:
+        del model
+        gc.collect()
+        print(f"{args.dtype} vs fp32 on {args.errors} pairs:")
+        compare_precisions(args, images, pairs[: args.errors])
+
+
+def reencode_per_pair(args, model, images, pairs, cached: float) -> None:
+    """Upstream's way: both images encoded again for every pair (measured on a subset)."""
     sub = pairs[: args.reencode_pairs]
     t = time.perf_counter()
     with torch.no_grad():
@@ -148,11 +157,6 @@ def main():
         f"re-encoding per pair: {per_pair:.2f} s/pair -> {reencode:.1f} s for {len(pairs)} pairs "
         f"(extrapolated from {len(sub)}); caching speed-up x{reencode / cached:.2f}"
     )
-    if args.errors:
-        del model
-        gc.collect()
-        print(f"{args.dtype} vs fp32 on {args.errors} pairs:")
-        compare_precisions(args, images, pairs[: args.errors])
 
 
 def compare_precisions(args, images, pairs):
