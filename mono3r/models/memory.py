@@ -46,26 +46,62 @@ def return_memory_to_os() -> None:
 
 
 @contextlib.contextmanager
-def weights_in_own_pages(threshold: int = 1 << 20, after: int = 32 << 20):
+def weights_in_own_pages(threshold: int = 1 << 20):
     """While active, every allocation of ``threshold`` bytes or more gets pages of its own
     (glibc's mmap threshold), so weights loaded inside are returned to the OS as soon as they
     are released, and a packed GEMM buffer is resident only where MKL writes it (MKL sizes
     its fp32 buffers 1.7-3.3x the weight and fills about 1x; placed in recycled heap memory
-    the whole buffer would count). On exit the threshold is ``after`` (glibc's own ceiling
-    for its adaptive threshold on 64-bit), so activations keep using the heap. No-op
-    without glibc."""
+    the whole buffer would count). On exit the threshold is what it was before (32 MiB,
+    glibc's ceiling for its adaptive threshold on 64-bit, or :func:`activations_in_heap`'s).
+    The heap is trimmed first (glibc serves even a large request from free heap memory at the
+    top before it maps new pages), and is trimmed as usual while loading, so temporaries of the
+    load and of weight packing do not stay resident. No-op without glibc."""
+    return_memory_to_os()
+    with _mallopt({_M_MMAP_THRESHOLD: threshold, _M_TRIM_THRESHOLD: _GLIBC_TRIM_THRESHOLD}):
+        yield
+
+
+@contextlib.contextmanager
+def activations_in_heap(mmap_threshold: int = 1 << 30, keep: int = 1 << 30):
+    """While active, large activations come from the heap and freed ones stay there for the
+    next layer, instead of each getting fresh pages from the OS: glibc maps every block above
+    32 MiB (a DPT feature map of two 224x224 views in fp32 is 51 MB) on its own and unmaps it
+    when freed, so each such tensor costs a page fault per 4 KiB on first write, 4-6x the
+    time of a ReLU over it (measured). Up to ``keep`` bytes of freed heap stay mapped while
+    active; the heap is trimmed on exit. Weights loaded inside a nested
+    :func:`weights_in_own_pages` still get pages of their own. No-op without glibc."""
+    with _mallopt({_M_MMAP_THRESHOLD: mmap_threshold, _M_TRIM_THRESHOLD: keep}):
+        try:
+            yield
+        finally:
+            gc.collect()
+    return_memory_to_os()
+
+
+# glibc's mallopt parameters, and the values in force when mono3r has not changed them: for
+# the threshold the ceiling of glibc's adaptive value, for the others glibc's defaults.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_GLIBC_TRIM_THRESHOLD = 128 << 10
+_in_force = {_M_MMAP_THRESHOLD: 32 << 20, _M_TRIM_THRESHOLD: _GLIBC_TRIM_THRESHOLD}
+
+
+@contextlib.contextmanager
+def _mallopt(values: dict[int, int]):
+    """Set glibc malloc parameters for the duration; nested uses restore the outer values."""
     libc = _libc()
     if libc is None or not hasattr(libc, "mallopt"):
         yield
         return
-    libc.mallopt(_M_MMAP_THRESHOLD, threshold)
+    before = {k: _in_force[k] for k in values}
+    for k, v in values.items():
+        libc.mallopt(k, v)
+        _in_force[k] = v
     try:
         yield
     finally:
-        libc.mallopt(_M_MMAP_THRESHOLD, after)
-
-
-_M_MMAP_THRESHOLD = -3  # glibc mallopt parameter
+        for k, v in before.items():
+            libc.mallopt(k, v)
+            _in_force[k] = v
 
 
 @functools.cache

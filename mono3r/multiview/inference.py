@@ -20,7 +20,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from ..models import ImageCache, Mono3R, MonoPrediction, PairwiseEncoding, PairwiseNet, Refiner
-from ..models.memory import return_memory_to_os, weights_in_own_pages
+from ..models.memory import activations_in_heap, return_memory_to_os, weights_in_own_pages
 from ..models.mono3r import decode_and_refine, monocular_prediction
 from .align import PairPredictions
 
@@ -60,13 +60,16 @@ def run_pairs(
     model: PairwiseNet | Mono3R | StagedModel,
     images: torch.Tensor,
     pairs: list[tuple[int, int]],
-    batch_size: int = 4,
+    batch_size: int = 2,
     device: str | torch.device = "cpu",
     dtype: str | None = None,
     progress: bool = True,
     timings: dict | None = None,
 ) -> PairPredictions:
-    """``images (V, 3, H, W)`` in ``[-1, 1]`` -> predictions for ``pairs`` (list of (i, j))."""
+    """``images (V, 3, H, W)`` in ``[-1, 1]`` -> predictions for ``pairs`` (list of (i, j)).
+
+    The pairs are decoded with large activations kept in the heap
+    (:func:`~mono3r.models.memory.activations_in_heap`)."""
     device = torch.device(device)
     v, _, h, w = images.shape
     timings = {} if timings is None else timings
@@ -127,7 +130,8 @@ def run_pairs(
         conf1=torch.empty(e, h, w),
         conf2=torch.empty(e, h, w),
     )
-    with autocast_context(device, dtype):
+    # Only here: the heap's free memory stays mapped while active, which the loads above must not see.
+    with autocast_context(device, dtype), activations_in_heap():
         for k in tqdm(range(0, e, batch_size), desc="decode pairs", disable=not progress, unit="batch"):
             idx = out.edges[k : k + batch_size]
             a, b = idx[:, 0].to(device), idx[:, 1].to(device)

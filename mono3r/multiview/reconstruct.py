@@ -120,7 +120,7 @@ def reconstruct(
     device: str = "cpu",
     dtype: str | None = None,
     half_heads: bool = False,
-    batch_size: int = 4,
+    batch_size: int = 2,
     memory_gb: float | None = None,
     progress: bool = True,
 ) -> Scene:
