@@ -34,7 +34,8 @@ class ResidualConvUnit(nn.Module):
         self.conv2 = nn.Conv2d(dim, dim, 3, padding=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x + self.conv2(F.relu(self.conv1(F.relu(x))))
+        # the inner ReLU in place: conv1's output has no other reader (one full-size buffer fewer)
+        return x + self.conv2(self.conv1(F.relu(x)).relu_())
 
 
 class FusionBlock(nn.Module):
@@ -83,7 +84,7 @@ class DPTCore(nn.Module):
             nn.Conv2d(feature_dim, feature_dim // 2, 3, padding=1),
             Upsample2x(),
             nn.Conv2d(feature_dim // 2, last_dim, 3, padding=1),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),  # on the conv's own output, at full image resolution
             nn.Conv2d(last_dim, num_channels, 1),
         )
         d = layer_dims
