@@ -124,7 +124,7 @@ def main():
         f"peak RSS {peak_rss_gb():.2f} GB"
     )
     if not args.whole:
-        del model
+        model = None  # the staged model: nothing of it stays alive during alignment
     gc.collect()
     pred.conf1.uniform_(1.5, 6)  # random weights give meaningless confidences; make alignment do real work
     pred.conf2.uniform_(1.5, 6)
@@ -136,9 +136,9 @@ def main():
     del pred
     gc.collect()
     if args.reencode_pairs > 0:
-        reencode_per_pair(args, model if args.whole else whole(args), images, pairs, cached)
+        reencode_per_pair(args, model or whole(args), images, pairs, cached)
     if args.errors:
-        del model
+        model = None
         gc.collect()
         print(f"{args.dtype} vs fp32 on {args.errors} pairs:")
         compare_precisions(args, images, pairs[: args.errors])
