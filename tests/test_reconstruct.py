@@ -219,3 +219,34 @@ def test_exports_when_no_pixel_passes_the_threshold(reconstruction, tmp_path):
     assert "points" not in glb.geometry and sum(k.startswith("camera_") for k in glb.geometry) == 4
     assert b"element vertex 0\n" in (tmp_path / "points.ply").read_bytes()[:400]
     assert (tmp_path / "colmap" / "points3D.txt").is_file() and (tmp_path / "cameras.json").is_file()
+
+
+def test_half_heads_casts_every_branch_as_it_loads(photos, monkeypatch):
+    """--dtype bf16 --half-heads: the staged loader hands run_pairs a MoGe whose conv heads, a
+    pairwise network whose DPT heads and a refiner whose convs are bf16, and the scene stays
+    close to the fp32 one."""
+    import importlib
+
+    from mono3r.models import PairwiseNet
+    from mono3r.models.monocular import MonocularBase
+
+    rec = importlib.import_module("mono3r.multiview.reconstruct")
+    seen = {}
+    real = rec.optimize_for_cpu_inference_
+
+    def record(m):
+        convs = [c for c in m.modules() if isinstance(c, torch.nn.Conv2d)]
+        if isinstance(m, MonocularBase):
+            convs = [c for h in m.head_modules() for c in h.modules() if isinstance(c, torch.nn.Conv2d)]
+        elif isinstance(m, PairwiseNet):
+            convs = [c for c in m.downstream_head1.modules() if isinstance(c, torch.nn.Conv2d)]
+        seen[type(m).__name__ if not isinstance(m, MonocularBase) else "monocular"] = {c.weight.dtype for c in convs}
+        return real(m)
+
+    kw = dict(checkpoint=tiny_checkpoints()["pairwise"], mono=tiny_checkpoints()["monocular"], size=64, iters=3)
+    ref = rec.reconstruct(photos, progress=False, **kw)
+    monkeypatch.setattr(rec, "optimize_for_cpu_inference_", record)
+    half = rec.reconstruct(photos, dtype="bf16", half_heads=True, progress=False, **kw)
+    assert seen == {"monocular": {torch.bfloat16}, "PairwiseNet": {torch.bfloat16}, "Refiner": {torch.bfloat16}}
+    d = np.abs(half.depth - ref.depth).max() / np.abs(ref.depth).max()
+    assert np.isfinite(half.depth).all() and d < 0.1, d  # 5.6e-2 measured: tiny models, 3 iterations

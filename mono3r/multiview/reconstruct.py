@@ -132,8 +132,8 @@ def reconstruct(
     weights, channels-last convs); nothing of it is alive during global alignment. A
     ``model`` passed in is used as it is.
 
-    ``dtype`` 'bf16' / 'fp16' casts the transformer weights once; ``half_heads`` casts the
-    pairwise heads too (faster decoding, a little less accurate: see ``bench/multiview.py``).
+    ``dtype`` 'bf16' / 'fp16' casts the transformer weights once; ``half_heads`` casts both
+    branches' heads and the refiner too (faster, a little less accurate: see ``bench/multiview.py``).
     """
     timings = {}
     t0 = time.perf_counter()
