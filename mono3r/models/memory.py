@@ -1,4 +1,5 @@
-"""Freeing a module's weights in place, for pipelines that need a branch only for one phase."""
+"""Memory for inference pipelines: freeing a module's weights in place (for a branch needed in
+one phase only), and glibc allocator settings for loading weights and for large activations."""
 
 from __future__ import annotations
 
@@ -70,12 +71,11 @@ def activations_in_heap(mmap_threshold: int = 1 << 30, keep: int = 1 << 30):
     time of a ReLU over it (measured). Up to ``keep`` bytes of freed heap stay mapped while
     active; the heap is trimmed on exit. Weights loaded inside a nested
     :func:`weights_in_own_pages` still get pages of their own. No-op without glibc."""
-    with _mallopt({_M_MMAP_THRESHOLD: mmap_threshold, _M_TRIM_THRESHOLD: keep}):
-        try:
+    try:
+        with _mallopt({_M_MMAP_THRESHOLD: mmap_threshold, _M_TRIM_THRESHOLD: keep}):
             yield
-        finally:
-            gc.collect()
-    return_memory_to_os()
+    finally:
+        return_memory_to_os()  # with the usual thresholds back
 
 
 # glibc's mallopt parameters, and the values in force when mono3r has not changed them: for
