@@ -250,3 +250,15 @@ def test_half_heads_casts_every_branch_as_it_loads(photos, monkeypatch):
     assert seen == {"monocular": {torch.bfloat16}, "PairwiseNet": {torch.bfloat16}, "Refiner": {torch.bfloat16}}
     d = np.abs(half.depth - ref.depth).max() / np.abs(ref.depth).max()
     assert np.isfinite(half.depth).all() and d < 0.1, d  # 5.6e-2 measured: tiny models, 3 iterations
+
+
+@pytest.mark.parametrize("dtype", ["bf16", "fp16"])
+def test_half_precision_without_native_support_warns(photos, monkeypatch, dtype):
+    import importlib
+
+    rec = importlib.import_module("mono3r.multiview.reconstruct")
+    monkeypatch.setattr(rec, "cpu_has_native", lambda d: False)
+    with pytest.warns(UserWarning, match=f"--dtype {dtype}: this CPU has no"):
+        rec.reconstruct(
+            photos, checkpoint=tiny_checkpoints()["pairwise"], size=64, dtype=dtype, iters=1, progress=False
+        )

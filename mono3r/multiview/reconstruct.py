@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -37,6 +38,23 @@ def _is_mono3r_file(checkpoint, mono=None) -> bool:
     if own and mono is not None:
         raise ValueError(f"{checkpoint} is a Mono3R checkpoint with its own monocular branch; drop --mono")
     return own
+
+
+def cpu_has_native(dtype: torch.dtype) -> bool:
+    """Whether this CPU computes ``dtype`` matmuls natively (bf16: AMX or AVX512-BF16; fp16:
+    AMX-FP16), which is what makes half precision faster than fp32 on CPU."""
+    probes = {
+        torch.bfloat16: ("_is_amx_tile_supported", "_is_avx512_bf16_supported"),
+        torch.float16: ("_is_amx_fp16_supported",),
+    }
+    return any(getattr(torch.cpu, name, lambda: False)() for name in probes.get(dtype, ()))
+
+
+def _slow_half_message(half: torch.dtype) -> str:
+    if half == torch.bfloat16:
+        return "--dtype bf16: this CPU has no AMX or AVX512-BF16, so bf16 runs emulated, usually slower than fp32"
+    hint = "; --dtype bf16 is native here" if cpu_has_native(torch.bfloat16) else ""
+    return f"--dtype fp16: this CPU has no AMX-FP16, so fp16 matmuls run at about the fp32 rate or slower{hint}"
 
 
 def staged_model(
@@ -154,6 +172,8 @@ def reconstruct(
         # which re-casts every weight on every call.
         half = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(dtype)
         cpu = torch.device(device).type == "cpu"
+        if cpu and half is not None and not cpu_has_native(half):
+            warnings.warn(_slow_half_message(half), stacklevel=2)
         model = staged_model(checkpoint, mono, half, half_heads, cpu=cpu, check_pairwise=check_size)
         model_name = "Mono3R" if model.load_monocular is not None else "PairwiseNet"
         dtype = None
