@@ -199,7 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="with --dtype bf16/fp16: run both branches' heads and the refiner in it too (faster)",
     )
-    rec.add_argument("--batch-size", type=int, default=2, help="pairs decoded at once (images encoded at once)")
+    rec.add_argument(
+        "--batch-size", type=int, default=2, help="pairs decoded at once, and images per batch of the encoders"
+    )
     rec.add_argument("--quiet", action="store_true", help="no progress bars")
     rec.set_defaults(func=_cmd_reconstruct)
 
