@@ -47,6 +47,7 @@ from tqdm.auto import tqdm
 
 from ..geometry.pointmaps import rotate
 from ..geometry.sim3 import Moments, sim3_from_moments, umeyama
+from ..models.memory import activations_in_heap
 
 
 @dataclass
@@ -271,6 +272,7 @@ def _fit_cameras(
     return R, t, 1.0 / g, depth
 
 
+@activations_in_heap()  # its per-iteration temporaries are 100+ MB: reuse their pages
 def global_align(
     pairs: PairPredictions,
     n_views: int | None = None,
