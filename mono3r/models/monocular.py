@@ -101,6 +101,7 @@ class MonocularBase(nn.Module):
     version: int
 
     def backbone_module(self) -> nn.Module:
+        """The DINOv2 ViT."""
         raise NotImplementedError
 
     def head_modules(self) -> list[nn.Module]:
