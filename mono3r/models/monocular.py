@@ -31,6 +31,7 @@ from ..geometry.focal import recover_focal_shift
 from .dinov2 import DINOv2
 from .layers.conv import ResidualConvBlock, UpConv
 from .layers.precision import half_precision_matmuls_
+from .memory import activations_in_heap
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -125,6 +126,7 @@ class MonocularBase(nn.Module):
         return int(lo + (resolution_level / 9) * (hi - lo))
 
     @torch.no_grad()
+    @activations_in_heap()  # full-resolution head maps reach 100+ MB: reuse their pages
     def infer(
         self,
         image: torch.Tensor,

@@ -130,7 +130,8 @@ def run_pairs(
         conf1=torch.empty(e, h, w),
         conf2=torch.empty(e, h, w),
     )
-    # Only here: the heap's free memory stays mapped while active, which the loads above must not see.
+    # Only here: the heap's free memory stays mapped while active, which the loads above must not
+    # see, and MoGe's maps at 224 px batches stay below glibc's 32 MiB anyway.
     with autocast_context(device, dtype), activations_in_heap():
         for k in tqdm(range(0, e, batch_size), desc="decode pairs", disable=not progress, unit="batch"):
             idx = out.edges[k : k + batch_size]
