@@ -77,14 +77,19 @@ def cold_weight_gflops(dtype: torch.dtype, layers: int = 24, rows: int = 392, re
     return 2 * rows * 1024 * 4096 * layers / sec / 1e9
 
 
+def vit_gflops(dtype: torch.dtype) -> float:
+    """:func:`matmul_gflops` of ViT-L's MLP input shape: 392 tokens x 1024 -> 4096, one weight."""
+    return matmul_gflops(dtype, n=4096, m=392, k=1024, reps=20)
+
+
 def machine_rates() -> dict:
     """fp32 / bf16 matmul rates: square 2048^3, ViT-L-shaped (392 tokens x 1024 -> 4096) with one
     cached weight, and the same over 24 distinct weights (:func:`cold_weight_gflops`)."""
     return {
         ("fp32", "square"): matmul_gflops(torch.float32),
         ("bf16", "square"): matmul_gflops(torch.bfloat16),
-        ("fp32", "vit"): matmul_gflops(torch.float32, n=4096, m=392, k=1024, reps=20),
-        ("bf16", "vit"): matmul_gflops(torch.bfloat16, n=4096, m=392, k=1024, reps=20),
+        ("fp32", "vit"): vit_gflops(torch.float32),
+        ("bf16", "vit"): vit_gflops(torch.bfloat16),
         ("fp32", "cold"): cold_weight_gflops(torch.float32),
         ("bf16", "cold"): cold_weight_gflops(torch.bfloat16),
     }
@@ -106,12 +111,14 @@ def print_machine(threads: int) -> dict:
 class Interleaved:
     """Per-round model time and matmul rates (see :func:`interleaved`)."""
 
+    kind: str  # "fp32" or "bf16": the matmuls the rates were measured in
     first: float  # the untimed first call (for compiled modes: includes the compile)
     seconds: list[float]
     square: list[float]  # GFLOP/s of the square matmul measured right before each round
     vit: list[float]  # GFLOP/s of the ViT-shaped matmul, likewise
 
-    def line(self, flops: float, kind: str) -> str:
+    def line(self, flops: float) -> str:
+        kind = self.kind
         sec = statistics.median(self.seconds)
         sq = [flops / t / 1e9 / r for t, r in zip(self.seconds, self.square)]
         vit = [flops / t / 1e9 / r for t, r in zip(self.seconds, self.vit)]
@@ -123,17 +130,19 @@ class Interleaved:
         ) + (f"; first call {self.first:.1f} s" if self.first > 3 * sec else "")
 
 
-def interleaved(fn, dtype: torch.dtype, rounds: int = 3, reps: int = 3) -> Interleaved:
-    """Time ``fn`` in ``rounds`` rounds, measuring the matmul rates in ``dtype`` right before
-    each: on a shared machine the rate drifts by 10-20 % within minutes, so each model time is
-    compared with the rate measured beside it (:meth:`Interleaved.line` prints the median
-    ratio and its range over rounds)."""
+def interleaved(fn, mode: str, rounds: int = 3, reps: int = 3) -> Interleaved:
+    """Time ``fn`` in ``rounds`` rounds, measuring the matmul rates of ``mode``'s precision (one
+    of :data:`MODES` / :data:`COMPILE_MODES`) right before each: on a shared machine the rate
+    drifts by 10-20 % within minutes, so each model time is compared with the rate measured
+    beside it (:meth:`Interleaved.line` prints the median ratio and its range over rounds)."""
+    kind = "fp32" if mode.startswith("fp32") else "bf16"
+    dtype = torch.float32 if kind == "fp32" else torch.bfloat16
     t = time.perf_counter()
     fn()
-    out = Interleaved(time.perf_counter() - t, [], [], [])
+    out = Interleaved(kind, time.perf_counter() - t, [], [], [])
     for _ in range(rounds):
         out.square.append(matmul_gflops(dtype))
-        out.vit.append(matmul_gflops(dtype, n=4096, m=392, k=1024, reps=20))
+        out.vit.append(vit_gflops(dtype))
         out.seconds.append(timeit(fn, reps=reps, warmup=0))
     return out
 

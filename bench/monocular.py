@@ -56,12 +56,10 @@ def main():
                 with torch.inference_mode(), ctx():
                     return model_m(x, tokens)
 
-            kind = "fp32" if mode.startswith("fp32") else "bf16"
-            dtype = torch.float32 if kind == "fp32" else torch.bfloat16
             small = tokens <= 256
-            timing = interleaved(run, dtype, args.rounds if small else 1, args.reps if small else 1)
+            timing = interleaved(run, mode, args.rounds if small else 1, args.reps if small else 1)
             res[(mode, name)] = run()
-            print(f"{name:32s} {mode:14s}: {timing.line(flops_of[tokens], kind)}")
+            print(f"{name:32s} {mode:14s}: {timing.line(flops_of[tokens])}")
     for name, _ in cases:
         for mode in modes[1:] if "fp32" in modes else []:
             a, b = res[(mode, name)], res[("fp32", name)]

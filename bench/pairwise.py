@@ -47,11 +47,9 @@ def main():
                 with torch.inference_mode(), ctx():
                     return net(x1, x2)
 
-            kind = "fp32" if mode.startswith("fp32") else "bf16"
-            dtype = torch.float32 if kind == "fp32" else torch.bfloat16
-            timing = interleaved(run, dtype, args.rounds, args.reps)
+            timing = interleaved(run, mode, args.rounds, args.reps)
             results[mode] = run()
-            print(f"{name:46s} {mode:14s}: {timing.line(flops, kind)}")
+            print(f"{name:46s} {mode:14s}: {timing.line(flops)}")
         for mode in modes[1:] if "fp32" in modes else []:
             a, b = results[mode], results["fp32"]
             print(
