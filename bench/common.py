@@ -45,13 +45,20 @@ def model_variants(model: torch.nn.Module, modes=MODES):
             del m
 
 
+def _own_generator() -> torch.Generator:
+    # Rate measurements draw from their own generator: the global one seeds the models' random
+    # weights, which must not depend on how many rates were measured before them.
+    return torch.Generator().manual_seed(0)
+
+
 def matmul_gflops(
     dtype: torch.dtype, n: int = 2048, reps: int = 10, m: int | None = None, k: int | None = None
 ) -> float:
     """Median GFLOP/s of an ``(m x k) @ (k x n)`` matmul in ``dtype`` (square ``n`` by default)."""
     m, k = m or n, k or n
-    a = torch.randn(m, k).to(dtype)
-    b = torch.randn(k, n).to(dtype)
+    g = _own_generator()
+    a = torch.randn(m, k, generator=g).to(dtype)
+    b = torch.randn(k, n, generator=g).to(dtype)
     for _ in range(3):
         a @ b
     times = []
@@ -65,8 +72,9 @@ def matmul_gflops(
 def cold_weight_gflops(dtype: torch.dtype, layers: int = 24, rows: int = 392, reps: int = 3) -> float:
     """GFLOP/s of ViT-L's ``1024 -> 4096`` linear over ``layers`` distinct weights in turn, as a
     network runs them: each weight comes from memory once per pass instead of from cache."""
-    x = torch.randn(rows, 1024).to(dtype)
-    ws = [torch.randn(4096, 1024).to(dtype) for _ in range(layers)]
+    g = _own_generator()
+    x = torch.randn(rows, 1024, generator=g).to(dtype)
+    ws = [torch.randn(4096, 1024, generator=g).to(dtype) for _ in range(layers)]
     with torch.inference_mode():
 
         def run():
