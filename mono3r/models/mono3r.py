@@ -200,9 +200,9 @@ def monocular_prediction(monocular: MoGeV1 | MoGeV2, image: torch.Tensor) -> Mon
     """``image (B, 3, H, W)`` in ``[-1, 1]`` -> the monocular branch's result at image resolution."""
     h, w = image.shape[-2:]
     out = monocular((image.float() + 1) / 2, mono_num_tokens(h, w))
-    valid = out.valid
-    points = torch.where(valid[..., None], out.points.float(), torch.zeros_like(out.points.float()))
-    feature = feature_to_image(out.feature.float(), (h, w), valid)
+    valid = out.valid  # the monocular outputs are float32 whatever its precision
+    points = torch.where(valid[..., None], out.points, torch.zeros_like(out.points))
+    feature = feature_to_image(out.feature, (h, w), valid)
     # Channels-last, as the refiner reads it (made once per image, not once per pair).
     return MonoPrediction(points, valid, feature.contiguous(memory_format=torch.channels_last))
 

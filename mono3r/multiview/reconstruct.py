@@ -74,10 +74,7 @@ def staged_model(
     own = _is_mono3r_file(checkpoint, mono)
 
     def prepare(module):
-        if isinstance(module, PairwiseNet):
-            if half is not None:
-                module.half_precision_(half, heads=half_heads)
-        elif isinstance(module, Refiner):
+        if isinstance(module, Refiner):  # all heads, no transformer: half precision only with half_heads
             if half is not None and half_heads:
                 module.half_precision_(half)
         elif half is not None:
