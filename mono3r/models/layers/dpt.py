@@ -39,7 +39,7 @@ class ResidualConvUnit(nn.Module):
 
 
 class FusionBlock(nn.Module):
-    """Adds a refined skip input (if any), refines, upsamples x2 and mixes with a 1x1 conv."""
+    """Adds a refined skip input (if any), refines, mixes with a 1x1 conv and upsamples x2."""
 
     def __init__(self, dim: int):
         super().__init__()
@@ -51,7 +51,10 @@ class FusionBlock(nn.Module):
     def forward(self, x: torch.Tensor, skip: torch.Tensor | None = None) -> torch.Tensor:
         if skip is not None:
             x = x + self.resConfUnit1(skip)
-        return self.out_conv(upsample2x(self.resConfUnit2(x)))
+        # Upstream mixes after upsampling. A 1x1 conv and a bilinear resize commute exactly (the
+        # resize is a per-channel average whose weights sum to 1, so the bias passes through), and
+        # mixing first costs a quarter of the FLOPs.
+        return upsample2x(self.out_conv(self.resConfUnit2(x)))
 
 
 class Scratch(nn.Module):
