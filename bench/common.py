@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from mono3r.models.cpu_inference import optimize_for_cpu_inference_
+from mono3r.models.cpu_inference import PackedLinear, optimize_for_cpu_inference_
 
 MODES = ("fp32", "fp32-cpu", "bf16-autocast", "bf16-weights", "bf16-cpu", "bf16-cpu-heads")
 # Opt-in (--modes): torch.compile with inductor's freezing pass. Each costs a 40-90 s compile
@@ -153,6 +153,44 @@ def interleaved(fn, mode: str, rounds: int = 3, reps: int = 3) -> Interleaved:
         out.vit.append(vit_gflops(dtype))
         out.seconds.append(timeit(fn, reps=reps, warmup=0))
     return out
+
+
+def layer_floor(fn, model: torch.nn.Module, reps: int = 3) -> float:
+    """Median seconds of ``model``'s linear and conv layers alone, as one call of ``fn`` runs them.
+
+    One call records every such layer's input; the calls are then replayed in their order with
+    nothing in between (no attention, norms, activations or copies), each weight still coming
+    from memory once per pass. ``flops / (floor * rate)`` bounds the fraction of the matmul rate
+    the whole network can reach: the part the GEMM libraries leave, before any other op runs.
+    """
+    kinds = (torch.nn.Linear, torch.nn.Conv2d, torch.nn.ConvTranspose2d, PackedLinear)
+    calls = []
+    hooks = [
+        m.register_forward_hook(lambda m, args, out: calls.append((m, args[0])))
+        for m in model.modules()
+        if isinstance(m, kinds)
+    ]
+    try:
+        fn()
+    finally:
+        for h in hooks:
+            h.remove()
+
+    def replay():
+        with torch.inference_mode():
+            for m, x in calls:
+                m(x)
+
+    return timeit(replay, reps=reps)
+
+
+def floor_line(flops: float, floor: float, timing: Interleaved) -> str:
+    """How far ``timing``'s mode could go if only its linear/conv layers took time."""
+    sec, rate = statistics.median(timing.seconds), statistics.median(timing.square)
+    return (
+        f"linear/conv layers alone {floor:6.3f} s ({100 * floor / sec:.0f}% of the network's time): "
+        f"bound {100 * flops / floor / 1e9 / rate:.0f}% of {timing.kind} square matmul"
+    )
 
 
 def timeit(fn, reps: int = 3, warmup: int = 1) -> float:

@@ -11,7 +11,18 @@ from __future__ import annotations
 import argparse
 
 import torch
-from common import MODE_HELP, MODES, count_flops, interleaved, model_variants, print_machine, rel_err, rel_l2
+from common import (
+    MODE_HELP,
+    MODES,
+    count_flops,
+    floor_line,
+    interleaved,
+    layer_floor,
+    model_variants,
+    print_machine,
+    rel_err,
+    rel_l2,
+)
 
 from mono3r.models.monocular import MoGeV1
 
@@ -60,6 +71,8 @@ def main():
             timing = interleaved(run, mode, args.rounds if small else 1, args.reps if small else 1)
             res[(mode, name)] = run()
             print(f"{name:32s} {mode:14s}: {timing.line(flops_of[tokens])}")
+            if small:
+                print(f"{'':32s} {'':14s}  {floor_line(flops_of[tokens], layer_floor(run, model_m), timing)}")
     for name, _ in cases:
         for mode in modes[1:] if "fp32" in modes else []:
             a, b = res[(mode, name)], res[("fp32", name)]

@@ -10,7 +10,18 @@ from __future__ import annotations
 import argparse
 
 import torch
-from common import MODE_HELP, MODES, count_flops, interleaved, model_variants, print_machine, rel_err, rel_l2
+from common import (
+    MODE_HELP,
+    MODES,
+    count_flops,
+    floor_line,
+    interleaved,
+    layer_floor,
+    model_variants,
+    print_machine,
+    rel_err,
+    rel_l2,
+)
 
 from mono3r.models import PairwiseConfig, PairwiseNet
 
@@ -50,6 +61,7 @@ def main():
             timing = interleaved(run, mode, args.rounds, args.reps)
             results[mode] = run()
             print(f"{name:46s} {mode:14s}: {timing.line(flops)}")
+            print(f"{'':46s} {'':14s}  {floor_line(flops, layer_floor(run, net_m), timing)}")
         for mode in modes[1:] if "fp32" in modes else []:
             a, b = results[mode], results["fp32"]
             print(
