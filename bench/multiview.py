@@ -33,7 +33,7 @@ def peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
 
 
-def random_weights_(module: torch.nn.Module, convert: bool) -> torch.nn.Module:
+def random_weights_(module: torch.nn.Module, convert: bool, winograd: bool = True) -> torch.nn.Module:
     """Materialise a meta-device module with random weights, as a checkpoint load would."""
     module = module.to_empty(device="cpu")
     for p in module.parameters():
@@ -42,7 +42,7 @@ def random_weights_(module: torch.nn.Module, convert: bool) -> torch.nn.Module:
         b.fill_(0.5)
     module.eval()
     if convert:
-        optimize_for_cpu_inference_(module)
+        optimize_for_cpu_inference_(module, **({} if winograd else {"winograd_min_channels": 0}))
     return module
 
 
@@ -66,10 +66,16 @@ def staged(args) -> StagedModel:
         torch.nn.init.normal_(ref.delta_head[-1].weight, std=1e-3)
         return ref
 
+    def decode_phase(net):
+        if convert:  # as reconstruct: the heads' Winograd convs once the encoder is released
+            optimize_for_cpu_inference_(net)
+        return net
+
     return StagedModel(
-        lambda: random_weights_(skeleton(args).pairwise, convert),
+        lambda: random_weights_(skeleton(args).pairwise, convert, winograd=False),
         lambda: random_weights_(skeleton(args).monocular, convert),
         refiner,
+        decode_phase,
     )
 
 
@@ -117,7 +123,7 @@ def main():
     pred = run_pairs(model, images, pairs, batch_size=args.batch_size, progress=False, timings=timings)
     cached = time.perf_counter() - t
     phases = ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())
-    loading = sum(v for k, v in timings.items() if k.startswith("load "))
+    loading = sum(v for k, v in timings.items() if k.startswith("load ") or k == "prepare decode")
     cached -= loading  # random initialisation stands in for reading checkpoints: not inference
     print(
         f"cached inference, {len(pairs)} pairs: {cached:.1f} s without weight loading ({phases}); "

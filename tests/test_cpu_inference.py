@@ -13,6 +13,7 @@ from torch import nn
 from mono3r.checkpoints import load_monocular, load_pairwise
 from mono3r.models import Mono3R
 from mono3r.models.cpu_inference import PackedLinear, cpu_packing_available, optimize_for_cpu_inference_
+from mono3r.models.winograd import WinogradConv2d
 
 # This project's CPUs are x86 with MKL and oneDNN; a build without them would test nothing here.
 assert cpu_packing_available(), "this PyTorch build lacks MKL/oneDNN: the packed CPU kernels cannot be tested"
@@ -66,8 +67,10 @@ def test_shared_layer_is_packed_once():
 def test_optimized_pairwise_matches_plain(name):
     ref_net = load_pairwise(parity_file("dust3r", "models", name)).eval()
     net = load_pairwise(parity_file("dust3r", "models", name))
-    n = optimize_for_cpu_inference_(net, min_features=1)
+    n = optimize_for_cpu_inference_(net, min_features=1, winograd_min_channels=1)
     assert n > 0 and not any(isinstance(m, nn.Linear) for m in net.modules())
+    if name == "tiny_dpt.pth":  # every 3x3 stride-1 conv of both DPT heads: layer_rn, 8 RCUs, head
+        assert sum(isinstance(m, WinogradConv2d) for m in net.modules()) == 2 * (4 + 8 * 2 + 2)
     g = torch.Generator().manual_seed(0)
     # Portrait second view: the landscape/portrait head path runs too.
     x1, x2 = torch.rand(2, 3, 64, 96, generator=g) * 2 - 1, torch.rand(2, 3, 64, 96, generator=g) * 2 - 1
@@ -76,14 +79,15 @@ def test_optimized_pairwise_matches_plain(name):
         a, b = ref_net(x1, x2, true_shape2=ts2), net(x1, x2, true_shape2=ts2)
     for k in ("pts1", "conf1", "pts2", "conf2", "feat1", "feat2"):
         if getattr(a, k) is not None:
-            assert_close_rel(getattr(b, k), getattr(a, k), 1e-5, k)
+            assert_close_rel(getattr(b, k), getattr(a, k), 1e-5, k)  # with Winograd convs: 2e-6 measured
 
 
 @pytest.mark.parametrize("version", ["tiny_v1", "tiny_v2"])
 def test_optimized_monocular_matches_plain(version):
     path = parity_file("moge", version, "model.pt")
     ref_net, net = load_monocular(path).eval(), load_monocular(path)
-    assert optimize_for_cpu_inference_(net, min_features=1) > 0
+    assert optimize_for_cpu_inference_(net, min_features=1, winograd_min_channels=1) > 0
+    assert any(isinstance(m, WinogradConv2d) for m in net.modules())  # the heads' replicate-padded convs
     x = torch.rand(1, 3, 70, 90, generator=torch.Generator().manual_seed(1))
     with torch.inference_mode():
         a, b = ref_net(x, 100), net(x, 100)

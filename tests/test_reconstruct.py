@@ -194,16 +194,17 @@ def test_memory_limit_says_how_many_images_fit(photos):
 @pytest.mark.parametrize("dtype", [None, "fp32", "bf16"])
 def test_reconstruct_converts_its_own_model_for_cpu(photos, monkeypatch, dtype):
     """Every precision reconstruct offers on CPU, the CLI's default 'fp32' included, runs the
-    packed model it loaded."""
+    packed model it loaded: converted at load, and its heads' Winograd convs once the encoder
+    is released."""
     import importlib
 
     rec = importlib.import_module("mono3r.multiview.reconstruct")  # the package exports a function of that name
 
     converted = []
     real = rec.optimize_for_cpu_inference_
-    monkeypatch.setattr(rec, "optimize_for_cpu_inference_", lambda m: converted.append(m) or real(m))
+    monkeypatch.setattr(rec, "optimize_for_cpu_inference_", lambda m, **kw: converted.append(m) or real(m, **kw))
     rec.reconstruct(photos, checkpoint=tiny_checkpoints()["pairwise"], size=64, dtype=dtype, iters=1, progress=False)
-    assert len(converted) == 1
+    assert len(converted) == 2 and converted[0] is converted[1]
 
 
 def test_exports_when_no_pixel_passes_the_threshold(reconstruction, tmp_path):
@@ -237,14 +238,14 @@ def test_half_heads_casts_every_branch_as_it_loads(photos, monkeypatch):
     seen = {}
     real = rec.optimize_for_cpu_inference_
 
-    def record(m):
+    def record(m, **kwargs):
         convs = [c for c in m.modules() if isinstance(c, torch.nn.Conv2d)]
         if isinstance(m, MonocularBase):
             convs = [c for h in m.head_modules() for c in h.modules() if isinstance(c, torch.nn.Conv2d)]
         elif isinstance(m, PairwiseNet):
             convs = [c for c in m.downstream_head1.modules() if isinstance(c, torch.nn.Conv2d)]
         seen[type(m).__name__ if not isinstance(m, MonocularBase) else "monocular"] = {c.weight.dtype for c in convs}
-        return real(m)
+        return real(m, **kwargs)
 
     preds = []
     real_run_pairs = rec.run_pairs

@@ -71,15 +71,27 @@ def test_each_branch_is_released_after_its_phase(images):
         refs["pairwise"] = weakref.ref(net)
         return net
 
+    def decode_phase(net):
+        seen["encoder released before prepare_decode"] = all(is_released(m) for m in net.encoder_modules())
+        seen["prepare_decode before the refiner"] = "decoder kept" not in seen
+        return net
+
     def load_ref(net, mono_dim):
         # by the time the pairs run, the pairwise encoder's weights are gone
         seen["encoder released"] = all(is_released(m) for m in net.encoder_modules())
         seen["decoder kept"] = not is_released(net.dec_blocks)
         return Refiner(RefinerConfig(pair_dim=net.cfg.dpt_last_dim, mono_dim=mono_dim))
 
-    pred = run_pairs(StagedModel(load_pw, load_mono, load_ref), images, make_pairs(3, "complete"), progress=False)
+    staged = StagedModel(load_pw, load_mono, load_ref, decode_phase)
+    pred = run_pairs(staged, images, make_pairs(3, "complete"), progress=False)
     gc.collect()
-    assert seen == {"monocular gone before the pairwise load": True, "encoder released": True, "decoder kept": True}
+    assert seen == {
+        "monocular gone before the pairwise load": True,
+        "encoder released before prepare_decode": True,
+        "prepare_decode before the refiner": True,
+        "encoder released": True,
+        "decoder kept": True,
+    }
     assert refs["pairwise"]() is None  # nothing outlives run_pairs
     assert torch.isfinite(pred.pts1).all()
     with pytest.raises(ValueError, match="both load_monocular and load_refiner"):
@@ -103,3 +115,29 @@ def test_partial_read_equals_full_load(mono3r_file):
         assert all(torch.equal(got[k], ref[k]) for k in ref)
     with pytest.raises(ValueError, match="expected one of"):
         load_mono3r_part(mono3r_file, "decoder")
+
+
+def test_staged_cpu_model_converts_the_heads_winograd_convs_after_encoding(images, monkeypatch):
+    """The pairwise load converts everything but the heads' Winograd convs (4x their weights'
+    memory); those come in prepare_decode, once the encoder's weights are gone."""
+    import importlib
+
+    rec = importlib.import_module("mono3r.multiview.reconstruct")
+    calls = []
+    real = rec.optimize_for_cpu_inference_
+
+    def record(module, **kwargs):
+        calls.append((type(module).__name__, kwargs.get("winograd_min_channels", "default")))
+        if isinstance(module, torch.nn.Module) and hasattr(module, "encoder_modules"):
+            calls.append(("encoder released", all(is_released(m) for m in module.encoder_modules())))
+        return real(module, **kwargs)
+
+    monkeypatch.setattr(rec, "optimize_for_cpu_inference_", record)
+    staged = staged_model(parity_file("dust3r", "models", "tiny_dpt.pth"))
+    run_pairs(staged, images, make_pairs(3, "swin-1"), progress=False)
+    assert calls == [
+        ("PairwiseNet", 0),
+        ("encoder released", False),
+        ("PairwiseNet", "default"),
+        ("encoder released", True),
+    ]

@@ -1,6 +1,7 @@
 """Inference-only weight layouts for x86 CPUs: :func:`optimize_for_cpu_inference_`.
 
-Two changes, both what ``torch.compile``'s CPU "freezing" pass does, applied in eager mode:
+Three changes; the first two are what ``torch.compile``'s CPU "freezing" pass does, applied in
+eager mode:
 
 1. Linear layers get pre-packed weights (:class:`PackedLinear`). A GEMM library spends part
    of every call re-arranging the weight matrix into the blocked layout its micro-kernels
@@ -12,10 +13,15 @@ Two changes, both what ``torch.compile``'s CPU "freezing" pass does, applied in 
 2. Convolution weights are stored channels-last, so oneDNN picks its channels-last kernels
    and activations stay channels-last through the conv heads: the DPT head's 3x3 convs go
    from ~230 to ~300 GFLOP/s.
+3. float32 3x3 convs with enough channels run by Winograd's F(4x4, 3x3) algorithm
+   (:mod:`mono3r.models.winograd`): 4x fewer multiplications, up to 2x faster at the DPT
+   head's 256-channel stages.
 
-Results equal the unconverted model to rounding (summation order differs). The conversion
-is one-way: packed layers have no ``weight`` parameter, so the model can neither be trained
-nor saved, copied or pickled afterwards. Do those before converting.
+Results equal the unconverted model to rounding: summation order differs everywhere, and the
+Winograd convs' outputs differ from exact ones by ~1.5e-5 of their largest magnitude (direct
+convs: ~2e-6). The conversion is one-way: converted layers have no ``weight`` parameter, so
+the model can neither be trained nor saved, copied or pickled afterwards. Do those before
+converting.
 """
 
 from __future__ import annotations
@@ -24,6 +30,8 @@ import collections
 
 import torch
 from torch import nn
+
+from .winograd import WinogradConv2d, supports_winograd
 
 # The row count the packing is tuned for; any row count is computed correctly.
 _PACK_ROWS = 392
@@ -81,44 +89,68 @@ class PackedLinear(nn.Module):
         return f"in_features={self.in_features}, out_features={self.out_features}, dtype={self.dtype}"
 
 
-def optimize_for_cpu_inference_(module: nn.Module, min_features: int = 256) -> int:
-    """Convert ``module`` in place for CPU inference (see the module docstring); puts it in
-    eval mode.
-
-    Every CPU ``nn.Linear`` whose weight is float32 or bfloat16 and whose in/out widths are at
-    least ``min_features`` becomes a :class:`PackedLinear` (smaller GEMMs are too short for
-    packing to pay); conv weights become channels-last. Returns the number of packed layers;
-    where :func:`cpu_packing_available` is false only the conv layout changes.
-    """
-    module.eval()
-    for m in module.modules():
-        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)) and m.weight.device.type == "cpu":
-            m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last)
-    if not cpu_packing_available():
-        return 0
+def _replace_(module: nn.Module, wanted, make) -> int:
+    """Replace every child ``c`` of ``module``'s tree with ``wanted(c)`` true by ``make(c)``;
+    returns the number of replacements (a layer under two parents is replaced once)."""
     # (parent, name) pairs, not the layers themselves: each replaced layer's weight is freed
     # as soon as it is swapped out, so the conversion never holds two copies of the model.
+    # A module that reads some children's weights itself lists them in ``direct_weight_layers``.
     slots = [
         (parent, name)
         for parent in module.modules()
         for name, child in parent.named_children()
-        if isinstance(child, nn.Linear)
-        and child.weight.device.type == "cpu"
-        and child.weight.dtype in (torch.float32, torch.bfloat16)
-        and min(child.in_features, child.out_features) >= min_features
+        if wanted(child) and name not in getattr(parent, "direct_weight_layers", ())
     ]
     counts = collections.Counter(id(getattr(p, n)) for p, n in slots)
-    shared: dict[int, tuple[nn.Linear, PackedLinear]] = {}  # a layer under two parents: packed once
-    n_packed = 0
+    shared: dict[int, tuple[nn.Module, nn.Module]] = {}  # keeps a shared layer (and its id) alive until done
+    n_made = 0
     for parent, name in slots:
         child = getattr(parent, name)
         if id(child) in shared:
             setattr(parent, name, shared[id(child)][1])
             continue
-        new = PackedLinear(child)
-        n_packed += 1
+        new = make(child)
+        n_made += 1
         if counts[id(child)] > 1:
-            shared[id(child)] = (child, new)  # keeps the layer (and its id) alive until done
+            shared[id(child)] = (child, new)
         setattr(parent, name, new)
         del child
-    return n_packed
+    return n_made
+
+
+def optimize_for_cpu_inference_(module: nn.Module, min_features: int = 256, winograd_min_channels: int = 96) -> int:
+    """Convert ``module`` in place for CPU inference (see the module docstring); puts it in
+    eval mode.
+
+    Every CPU ``nn.Linear`` whose weight is float32 or bfloat16 and whose in/out widths are at
+    least ``min_features`` becomes a :class:`PackedLinear` (smaller GEMMs are too short for
+    packing to pay). Every float32 3x3 stride-1 conv with at least ``winograd_min_channels``
+    input and output channels becomes a :class:`~mono3r.models.winograd.WinogradConv2d` (with
+    64 channels its transforms cost more than they save; ``0`` disables it); the other conv
+    weights become channels-last. Returns the number of replaced layers; where
+    :func:`cpu_packing_available` is false the linear layers stay as they are.
+    """
+
+    def packable(c: nn.Module) -> bool:
+        return (
+            isinstance(c, nn.Linear)
+            and c.weight.device.type == "cpu"
+            and c.weight.dtype in (torch.float32, torch.bfloat16)
+            and min(c.in_features, c.out_features) >= min_features
+        )
+
+    def winograd(c: nn.Module) -> bool:
+        return (
+            winograd_min_channels > 0
+            and supports_winograd(c)
+            and min(c.in_channels, c.out_channels) >= winograd_min_channels
+        )
+
+    module.eval()
+    for m in module.modules():
+        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)) and m.weight.device.type == "cpu":
+            m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last)
+    n_winograd = _replace_(module, winograd, WinogradConv2d)  # pure PyTorch: any CPU
+    if not cpu_packing_available():
+        return n_winograd
+    return n_winograd + _replace_(module, packable, PackedLinear)

@@ -60,6 +60,9 @@ class ConvGRU(nn.Module):
     the iterations once. The parameters keep the plain layout (input channels ``[h | x]``).
     """
 
+    # Read as weights, not called: inference conversions must keep them nn.Conv2d.
+    direct_weight_layers = ("convz", "convr", "convh")
+
     def __init__(self, hidden: int, inp: int):
         super().__init__()
         self.hidden = hidden
@@ -94,6 +97,9 @@ class ConvGRU(nn.Module):
 
 
 class Refiner(nn.Module):
+    # Read as weights, not called (see forward): inference conversions must keep them nn.Conv2d.
+    direct_weight_layers = ("context",)
+
     def __init__(self, cfg: RefinerConfig | None = None, **kwargs):
         super().__init__()
         cfg = cfg or RefinerConfig(**kwargs)

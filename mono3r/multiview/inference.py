@@ -33,13 +33,16 @@ class StagedModel:
 
     Order: ``load_monocular() -> MoGe`` (None: DUSt3R alone), run on every image, dropped;
     ``load_pairwise() -> PairwiseNet``, its encoder weights released once every image is
-    encoded; ``load_refiner(pairwise, mono_feature_dim) -> Refiner`` for the pairs. Loaders
+    encoded; then ``prepare_decode(pairwise) -> PairwiseNet`` if given (conversions only the
+    pairs need, made once the encoder's memory is free: the heads' Winograd convs hold 4x their
+    weights); ``load_refiner(pairwise, mono_feature_dim) -> Refiner`` for the pairs. Loaders
     must return modules nothing else refers to (else their memory cannot be returned).
     """
 
     load_pairwise: Callable[[], PairwiseNet]
     load_monocular: Callable[[], nn.Module] | None = None
     load_refiner: Callable[[PairwiseNet, int], Refiner] | None = None
+    prepare_decode: Callable[[PairwiseNet], PairwiseNet] | None = None
 
 
 def autocast_context(device: torch.device, dtype: str | None):
@@ -112,6 +115,11 @@ def run_pairs(
         pairwise.release_encoder_()
         return_memory_to_os()
     timings["encode"] = time.perf_counter() - t0
+    if staged and model.prepare_decode is not None:
+        t0 = time.perf_counter()
+        with weights_in_own_pages():
+            pairwise = model.prepare_decode(pairwise)
+        timings["prepare decode"] = time.perf_counter() - t0
 
     # 3. pairs
     refiner = None

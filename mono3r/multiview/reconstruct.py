@@ -73,14 +73,14 @@ def staged_model(
 
     own = _is_mono3r_file(checkpoint, mono)
 
-    def prepare(module):
+    def prepare(module, winograd: bool = True):
         if isinstance(module, Refiner):  # all heads, no transformer: half precision only with half_heads
             if half is not None and half_heads:
                 module.half_precision_(half)
         elif half is not None:
             module.half_precision_(half, heads=half_heads)
         if cpu:
-            optimize_for_cpu_inference_(module)
+            optimize_for_cpu_inference_(module, **({} if winograd else {"winograd_min_channels": 0}))
         return module
 
     def pairwise():
@@ -89,7 +89,12 @@ def staged_model(
             check_pairwise(net)
         if own or mono is not None:
             Mono3R.check_pairwise(net)
-        return prepare(net)
+        return prepare(net, winograd=False)  # the heads' Winograd convs: in decode_phase
+
+    def decode_phase(net: PairwiseNet) -> PairwiseNet:
+        if cpu:  # converts only what the first pass left: the heads' 3x3 convs
+            optimize_for_cpu_inference_(net)
+        return net
 
     def monocular():
         return prepare(load_mono3r_part(checkpoint, "monocular") if own else load_monocular(mono))
@@ -103,8 +108,8 @@ def staged_model(
         return prepare(ref)
 
     if own or mono is not None:
-        return StagedModel(pairwise, monocular, refiner)
-    return StagedModel(pairwise)
+        return StagedModel(pairwise, monocular, refiner, decode_phase)
+    return StagedModel(pairwise, prepare_decode=decode_phase)
 
 
 def _common_crop(views: list[View]) -> tuple[list[View], bool]:
