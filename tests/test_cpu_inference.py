@@ -12,8 +12,12 @@ from torch import nn
 
 from mono3r.checkpoints import load_monocular, load_pairwise
 from mono3r.models import Mono3R
-from mono3r.models.cpu_inference import PackedLinear, cpu_packing_available, optimize_for_cpu_inference_
-from mono3r.models.winograd import WinogradConv2d
+from mono3r.models.cpu_inference import (
+    PackedLinear,
+    WinogradConv2d,
+    cpu_packing_available,
+    optimize_for_cpu_inference_,
+)
 
 # This project's CPUs are x86 with MKL and oneDNN; a build without them would test nothing here.
 assert cpu_packing_available(), "this PyTorch build lacks MKL/oneDNN: the packed CPU kernels cannot be tested"

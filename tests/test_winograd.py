@@ -9,8 +9,8 @@ from conftest import assert_close_rel
 from torch import nn
 
 from mono3r.models import Refiner
-from mono3r.models.cpu_inference import optimize_for_cpu_inference_
-from mono3r.models.winograd import WinogradConv2d, supports_winograd, winograd_weights
+from mono3r.models.cpu_inference import WinogradConv2d, optimize_for_cpu_inference_
+from mono3r.models.winograd import supports_winograd, winograd_weights
 
 
 @pytest.mark.parametrize("padding_mode", ["zeros", "replicate"])
@@ -61,7 +61,7 @@ def test_winograd_refuses_what_it_cannot_do():
         with pytest.raises(TypeError, match="float32 3x3"):
             WinogradConv2d(conv)
     wc = WinogradConv2d(nn.Conv2d(4, 4, 3, padding=1))
-    with pytest.raises(RuntimeError, match="float32 CPU inference"):
+    with pytest.raises(RuntimeError, match="CPU inference on torch.float32"):
         wc(torch.randn(1, 4, 5, 5, dtype=torch.float64))
     with pytest.raises(RuntimeError, match="autograd"):
         wc(torch.randn(1, 4, 5, 5, requires_grad=True))

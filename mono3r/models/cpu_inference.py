@@ -31,7 +31,7 @@ import collections
 import torch
 from torch import nn
 
-from .winograd import WinogradConv2d, supports_winograd
+from .winograd import supports_winograd, winograd_conv3x3, winograd_transforms, winograd_weights
 
 # The row count the packing is tuned for; any row count is computed correctly.
 _PACK_ROWS = 392
@@ -42,11 +42,30 @@ def cpu_packing_available() -> bool:
     return torch.backends.mkl.is_available() and torch.backends.mkldnn.is_available()
 
 
-class PackedLinear(nn.Module):
-    """``y = x W^T + b`` with ``W`` pre-packed; ``x (..., in_features)`` -> ``(..., out_features)``.
+class InferenceLayer(nn.Module):
+    """Base of the converted layers: CPU inference in one dtype, no autograd; neither copied
+    nor pickled (their buffers are library-specific layouts of weights they no longer hold)."""
 
-    CPU inference only: inputs must have the weight's dtype, and no autograd runs through it.
-    """
+    dtype: torch.dtype  # what layers.precision.weight_dtype reads of a converted layer
+
+    def _check(self, x: torch.Tensor) -> None:
+        if x.dtype != self.dtype or x.device.type != "cpu" or (torch.is_grad_enabled() and x.requires_grad):
+            raise RuntimeError(
+                f"{type(self).__name__} is for CPU inference on {self.dtype} inputs; got {x.dtype} on {x.device}"
+                + (" with autograd" if x.requires_grad else "")
+                + " (load a fresh model to train, or to run on another device, precision or under autocast)"
+            )
+
+    def __deepcopy__(self, memo):
+        # A tensor copy of an opaque packed buffer would not keep its layout.
+        raise TypeError("a model converted by optimize_for_cpu_inference_ cannot be copied; copy it before converting")
+
+    def __getstate__(self):
+        raise TypeError("a model converted by optimize_for_cpu_inference_ cannot be pickled; save it before converting")
+
+
+class PackedLinear(InferenceLayer):
+    """``y = x W^T + b`` with ``W`` pre-packed; ``x (..., in_features)`` -> ``(..., out_features)``."""
 
     def __init__(self, linear: nn.Linear):
         super().__init__()
@@ -66,27 +85,45 @@ class PackedLinear(nn.Module):
         self._shape_only = torch.empty((), dtype=w.dtype).expand(self.out_features, self.in_features)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.dtype != self.dtype or x.device.type != "cpu" or (torch.is_grad_enabled() and x.requires_grad):
-            raise RuntimeError(
-                f"PackedLinear is for CPU inference on {self.dtype} inputs; got {x.dtype} on {x.device}"
-                + (" with autograd" if x.requires_grad else "")
-                + " (load a fresh model to train, or to run on another device or under autocast)"
-            )
+        self._check(x)
         x = x.contiguous()
         if self.dtype == torch.float32:
             rows = x.numel() // self.in_features
             return torch.ops.mkl._mkl_linear(x, self.packed, self._shape_only, self.bias, rows)
         return torch.ops.mkldnn._linear_pointwise(x, self.packed, self.bias, "none", [], "")
 
-    def __deepcopy__(self, memo):
-        # The packed buffer is opaque library memory: a tensor copy would not keep its layout.
-        raise TypeError("a model converted by optimize_for_cpu_inference_ cannot be copied; copy it before converting")
-
-    def __getstate__(self):
-        raise TypeError("a model converted by optimize_for_cpu_inference_ cannot be pickled; save it before converting")
-
     def extra_repr(self) -> str:
         return f"in_features={self.in_features}, out_features={self.out_features}, dtype={self.dtype}"
+
+
+class WinogradConv2d(InferenceLayer):
+    """A float32 ``nn.Conv2d(C_in, C_out, 3, padding=1)`` (stride 1, no dilation or groups; zero
+    or replicate padding) by :func:`~mono3r.models.winograd.winograd_conv3x3`.
+
+    Holds the transformed filters instead of the weight: 4x the memory (36 instead of 9 values
+    per filter). Outputs are channels-last.
+    """
+
+    def __init__(self, conv: nn.Conv2d):
+        super().__init__()
+        if not supports_winograd(conv):
+            raise TypeError(f"WinogradConv2d takes a float32 3x3, stride-1, padding-1 conv without groups, got {conv}")
+        self.in_channels, self.out_channels = conv.in_channels, conv.out_channels
+        self.padding_mode = conv.padding_mode
+        self.dtype = torch.float32
+        in_t, out_t = winograd_transforms()
+        self.register_buffer("u", winograd_weights(conv.weight), persistent=False)
+        bias = None if conv.bias is None else conv.bias.detach().clone()
+        self.register_buffer("bias", bias, persistent=False)
+        self.register_buffer("in_t", in_t, persistent=False)
+        self.register_buffer("out_t", out_t, persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        self._check(x)
+        return winograd_conv3x3(x, self.u, self.bias, self.in_t, self.out_t, self.padding_mode)
+
+    def extra_repr(self) -> str:
+        return f"{self.in_channels}, {self.out_channels}, kernel_size=3, padding=1, padding_mode={self.padding_mode}"
 
 
 def _replace_(module: nn.Module, wanted, make) -> int:

@@ -17,8 +17,9 @@ conv at 56x56 takes 11.7 ms instead of oneDNN's 22.0 ms, at 28x28 2.8 ms instead
 high resolution with 128 channels the transforms' memory traffic dominates and the gain shrinks
 (224x224: 82 vs 89 ms). The transforms amplify rounding: outputs differ from an exact
 convolution by ~1.5e-5 of their largest magnitude (oneDNN's direct kernel: ~2e-6), which is
-why :func:`~mono3r.models.cpu_inference.optimize_for_cpu_inference_` applies it to float32
-only: bfloat16 has too few mantissa bits for these transforms.
+why :func:`~mono3r.models.cpu_inference.optimize_for_cpu_inference_` applies it (as
+:class:`~mono3r.models.cpu_inference.WinogradConv2d`) to float32 only: bfloat16 has too few
+mantissa bits for these transforms.
 
 Layout: inputs ``(N, C, H, W)`` in any memory format; outputs are channels-last, as oneDNN's
 are in the converted models.
@@ -70,7 +71,9 @@ def winograd_weights(weight: torch.Tensor) -> torch.Tensor:
     return u.float().reshape(o, c, 36).permute(2, 1, 0).contiguous()
 
 
-def _transforms() -> tuple[torch.Tensor, torch.Tensor]:
+def winograd_transforms() -> tuple[torch.Tensor, torch.Tensor]:
+    """The tile transforms ``(36, 36)`` input (``B^T . B``) and ``(16, 36)`` output (``A^T . A``),
+    float32, acting on row-major flattened tiles."""
     bt, at = torch.tensor(_BT, dtype=torch.float64), torch.tensor(_AT, dtype=torch.float64)
     # Row-major flattening of a 6x6 (4x4) tile: kron(M, M) applies M along both tile axes.
     return torch.kron(bt, bt).float(), torch.kron(at, at).float()
@@ -87,7 +90,7 @@ def winograd_conv3x3(
     """``F.conv2d(x, w, bias, padding=1)`` for ``u = winograd_weights(w)``.
 
     ``x (N, C_in, H, W)`` float32; ``u (36, C_in, C_out)``; ``in_t (36, 36)`` and
-    ``out_t (16, 36)`` are the tile transforms (:func:`_transforms`). ``padding_mode``:
+    ``out_t (16, 36)`` are the tile transforms (:func:`winograd_transforms`). ``padding_mode``:
     ``'zeros'`` or ``'replicate'``. Returns ``(N, C_out, H, W)``, channels-last.
     """
     n, c, h, w = x.shape
@@ -117,50 +120,8 @@ def winograd_conv3x3(
     return y[:, :h, :w].contiguous().permute(0, 3, 1, 2)
 
 
-class WinogradConv2d(nn.Module):
-    """Inference-only replacement of a float32 ``nn.Conv2d(C_in, C_out, 3, padding=1)``
-    (stride 1, no dilation or groups; zero or replicate padding), by :func:`winograd_conv3x3`.
-
-    Holds the transformed filters instead of the weight (the same memory x4: 36 instead of 9
-    values per filter), so, like :class:`~mono3r.models.cpu_inference.PackedLinear`, it can
-    neither train nor be saved.
-    """
-
-    def __init__(self, conv: nn.Conv2d):
-        super().__init__()
-        if not supports_winograd(conv):
-            raise TypeError(f"WinogradConv2d takes a float32 3x3, stride-1, padding-1 conv without groups, got {conv}")
-        self.in_channels, self.out_channels = conv.in_channels, conv.out_channels
-        self.padding_mode = conv.padding_mode
-        self.dtype = torch.float32  # what layers.precision.weight_dtype reads of a converted layer
-        in_t, out_t = _transforms()
-        self.register_buffer("u", winograd_weights(conv.weight), persistent=False)
-        bias = None if conv.bias is None else conv.bias.detach().clone()
-        self.register_buffer("bias", bias, persistent=False)
-        self.register_buffer("in_t", in_t, persistent=False)
-        self.register_buffer("out_t", out_t, persistent=False)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.dtype != torch.float32 or x.device.type != "cpu" or (torch.is_grad_enabled() and x.requires_grad):
-            raise RuntimeError(
-                f"WinogradConv2d is for float32 CPU inference; got {x.dtype} on {x.device}"
-                + (" with autograd" if x.requires_grad else "")
-                + " (load a fresh model to train, or to run on another device or in another precision)"
-            )
-        return winograd_conv3x3(x, self.u, self.bias, self.in_t, self.out_t, self.padding_mode)
-
-    def __deepcopy__(self, memo):
-        raise TypeError("a model converted by optimize_for_cpu_inference_ cannot be copied; copy it before converting")
-
-    def __getstate__(self):
-        raise TypeError("a model converted by optimize_for_cpu_inference_ cannot be pickled; save it before converting")
-
-    def extra_repr(self) -> str:
-        return f"{self.in_channels}, {self.out_channels}, kernel_size=3, padding=1, padding_mode={self.padding_mode}"
-
-
 def supports_winograd(conv: nn.Module) -> bool:
-    """True for the convs :class:`WinogradConv2d` computes: float32 CPU ``nn.Conv2d`` 3x3,
+    """True for the convs :func:`winograd_conv3x3` computes: float32 CPU ``nn.Conv2d`` 3x3,
     stride 1, padding 1, dilation 1, one group, zero or replicate padding."""
     return (
         type(conv) is nn.Conv2d
