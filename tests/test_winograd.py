@@ -40,6 +40,12 @@ def test_winograd_reads_any_memory_format():
     assert_close_rel(a, ref, 2e-5, "layouts")
 
 
+def test_winograd_empty_batch():
+    conv = nn.Conv2d(8, 8, 3, padding=1)
+    with torch.inference_mode():
+        assert WinogradConv2d(conv)(torch.randn(0, 8, 5, 7)).shape == (0, 8, 5, 7)
+
+
 def test_winograd_weights_layout():
     w = torch.randn(5, 3, 3, 3, dtype=torch.float64)
     u = winograd_weights(w)

@@ -105,15 +105,15 @@ def winograd_conv3x3(
     y = x.new_empty(n, th, TILE, tw, TILE, o)
     # Bands of tile rows: the transformed tiles of one band stay in cache, and the temporaries
     # stay small (at 224x224 with 128 channels the whole image's would be 3 x 115 MB).
-    rows = max(1, _BAND_BYTES // (36 * 4 * n * tw * max(c, o)))
+    rows = max(1, _BAND_BYTES // max(1, 36 * 4 * n * tw * max(c, o)))
     for r0 in range(0, th, rows):
         band = tiles[:, :, :, r0 : r0 + rows]
-        p = band.shape[2] * band.shape[3] * band.shape[4]
+        p, rb = n * band.shape[3] * tw, band.shape[3]
         v = (in_t @ band.reshape(36, p * c)).view(36, p, c)  # B^T d B for every tile
         m = torch.bmm(v, u)  # (36, P, C_out)
         if bias is not None:
             m[_BIAS_SLOT] += bias
-        yb = (out_t @ m.view(36, p * o)).view(TILE, TILE, n, -1, tw, o)  # A^T m A
+        yb = (out_t @ m.view(36, p * o)).view(TILE, TILE, n, rb, tw, o)  # A^T m A
         y[:, r0 : r0 + rows].copy_(yb.permute(2, 3, 0, 4, 1, 5))
     y = y.view(n, TILE * th, TILE * tw, o)
     # A copy only where cropped.
