@@ -18,8 +18,8 @@ eager mode:
    head's 256-channel stages.
 
 Results equal the unconverted model to rounding: summation order differs everywhere, and the
-Winograd convs' outputs differ from exact ones by ~1.5e-5 of their largest magnitude (direct
-convs: ~2e-6). The conversion is one-way: converted layers have no ``weight`` parameter, so
+Winograd convs' outputs differ from exact ones by 1-2e-5 of their largest magnitude (direct
+convs: 1-4e-6). The conversion is one-way: converted layers have no ``weight`` parameter, so
 the model can neither be trained nor saved, copied or pickled afterwards. Do those before
 converting.
 """

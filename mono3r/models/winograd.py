@@ -10,13 +10,13 @@ channel-mixing matrix products, then maps back:
 With the interpolation points 0, +-1, +-2 and infinity, this takes 36 multiplications per
 4x4 tile and channel pair instead of 144: the 36 products are one batched GEMM of
 ``(tiles x C_in) @ (C_in x C_out)`` with 4x fewer FLOPs than the direct convolution. The two
-transforms are small GEMMs with fixed 36x36 / 16x36 matrices over all tiles at once.
+transforms are GEMMs with fixed 36x36 / 16x36 matrices over a band of tile rows at a time.
 
-Cost and accuracy, measured on this project's 2-core machine (float32, batch 2): a 256->256
-conv at 56x56 takes 11.7 ms instead of oneDNN's 22.0 ms, at 28x28 2.8 ms instead of 5.6; at
-high resolution with 128 channels the transforms' memory traffic dominates and the gain shrinks
-(224x224: 82 vs 89 ms). The transforms amplify rounding: outputs differ from an exact
-convolution by ~1.5e-5 of their largest magnitude (oneDNN's direct kernel: ~2e-6), which is
+Cost and accuracy on this project's 2-core machine (``bench/convs.py``, float32, 2 images): a
+256->256 conv at 56x56 takes 12.6 ms instead of oneDNN's direct 23.1 ms, at 28x28 3.0 instead of
+5.7; at 224x224 with 128 channels, where the transforms' memory traffic weighs more, 66 instead
+of 89 ms; with 64 channels it is no faster. Outputs differ from an exact convolution by 1-2e-5
+of their largest magnitude (direct: 1-4e-6), since the transforms amplify rounding; this is
 why :func:`~mono3r.models.cpu_inference.optimize_for_cpu_inference_` applies it (as
 :class:`~mono3r.models.cpu_inference.WinogradConv2d`) to float32 only: bfloat16 has too few
 mantissa bits for these transforms.
