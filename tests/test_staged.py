@@ -141,3 +141,28 @@ def test_staged_cpu_model_converts_the_heads_winograd_convs_after_encoding(image
         ("PairwiseNet", "default"),
         ("encoder released", True),
     ]
+
+
+def test_staged_cpu_model_with_winograd_heads_matches_the_plain_one(images, monkeypatch):
+    """The tiny DPT heads have too few channels for the default threshold; with every eligible
+    conv converted, the staged CPU model still gives the plain model's predictions."""
+    import importlib
+
+    rec = importlib.import_module("mono3r.multiview.reconstruct")
+    real = rec.optimize_for_cpu_inference_
+    kinds = []
+
+    def every_conv(module, **kwargs):
+        n = real(module, **{"winograd_min_channels": 1, **kwargs})
+        kinds.append(sum(type(m).__name__ == "WinogradConv2d" for m in module.modules()))
+        return n
+
+    monkeypatch.setattr(rec, "optimize_for_cpu_inference_", every_conv)
+    path = parity_file("dust3r", "models", "tiny_dpt.pth")
+    pairs = make_pairs(3, "complete")
+    got = run_pairs(staged_model(path), images, pairs, progress=False)
+    assert kinds[0] == 0 and kinds[1] > 0  # none at load, the heads' after encoding
+    want = run_pairs(load_pairwise(path), images, pairs, progress=False)
+    for k in ("pts1", "pts2", "conf1", "conf2"):
+        a, b = getattr(got, k), getattr(want, k)
+        assert ((a - b).abs().max() / b.abs().max()).item() < 1e-5, k
