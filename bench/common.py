@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from mono3r.models.cpu_inference import PackedLinear, optimize_for_cpu_inference_
+from mono3r.models.cpu_inference import InferenceLayer, optimize_for_cpu_inference_
 
 MODES = ("fp32", "fp32-cpu", "bf16-autocast", "bf16-weights", "bf16-cpu", "bf16-cpu-heads")
 # Opt-in (--modes): torch.compile with inductor's freezing pass. Each costs a 40-90 s compile
@@ -163,7 +163,7 @@ def layer_floor(fn, model: torch.nn.Module, reps: int = 3) -> float:
     from memory once per pass. ``flops / (floor * rate)`` bounds the fraction of the matmul rate
     the whole network can reach: the part the GEMM libraries leave, before any other op runs.
     """
-    kinds = (torch.nn.Linear, torch.nn.Conv2d, torch.nn.ConvTranspose2d, PackedLinear)
+    kinds = (torch.nn.Linear, torch.nn.Conv2d, torch.nn.ConvTranspose2d, InferenceLayer)  # packed, Winograd
     calls = []
     hooks = [
         m.register_forward_hook(lambda m, args, out: calls.append((m, args[0])))
