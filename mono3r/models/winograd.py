@@ -98,8 +98,15 @@ def winograd_conv3x3(
     th, tw = -(-h // TILE), -(-w // TILE)
     # 1 pixel of padding before, and after enough for whole tiles: those extra rows and
     # columns only reach outputs that are cropped away below.
-    pad = (1, TILE * tw + 1 - w, 1, TILE * th + 1 - h)
-    xp = F.pad(x, pad, mode="replicate" if padding_mode == "replicate" else "constant").permute(0, 2, 3, 1)
+    if padding_mode == "replicate":
+        xp = F.pad(x, (1, TILE * tw + 1 - w, 1, TILE * th + 1 - h), mode="replicate").permute(0, 2, 3, 1)
+    else:  # zeros: only the border is filled (F.pad fills the whole buffer, then copies over it)
+        xp = x.new_empty(n, TILE * th + 2, TILE * tw + 2, c)
+        xp[:, 1 : h + 1, 1 : w + 1].copy_(x.permute(0, 2, 3, 1))
+        xp[:, 0].zero_()
+        xp[:, h + 1 :].zero_()
+        xp[:, 1 : h + 1, 0].zero_()
+        xp[:, 1 : h + 1, w + 1 :].zero_()
     s = xp.stride()  # (N, H+, W+, C): contiguous for channels-last inputs, any layout works
     tiles = xp.as_strided((6, 6, n, th, tw, c), (s[1], s[2], s[0], TILE * s[1], TILE * s[2], s[3]), xp.storage_offset())
     y = x.new_empty(n, th, TILE, tw, TILE, o)
