@@ -107,7 +107,7 @@ def winograd_conv3x3(
         xp[:, h + 1 :].zero_()
         xp[:, 1 : h + 1, 0].zero_()
         xp[:, 1 : h + 1, w + 1 :].zero_()
-    s = xp.stride()  # (N, H+, W+, C): contiguous for channels-last inputs, any layout works
+    s = xp.stride()  # (N, H+, W+, C), in whatever layout F.pad returned
     tiles = xp.as_strided((6, 6, n, th, tw, c), (s[1], s[2], s[0], TILE * s[1], TILE * s[2], s[3]), xp.storage_offset())
     y = x.new_empty(n, th, TILE, tw, TILE, o)
     # Bands of tile rows: the transformed tiles of one band stay in cache, and the temporaries
@@ -115,7 +115,8 @@ def winograd_conv3x3(
     rows = max(1, _BAND_BYTES // max(1, 36 * 4 * n * tw * max(c, o)))
     for r0 in range(0, th, rows):
         band = tiles[:, :, :, r0 : r0 + rows]
-        p, rb = n * band.shape[3] * tw, band.shape[3]
+        rb = band.shape[3]  # tile rows in this band
+        p = n * rb * tw
         v = (in_t @ band.reshape(36, p * c)).view(36, p, c)  # B^T d B for every tile
         m = torch.bmm(v, u)  # (36, P, C_out)
         if bias is not None:
