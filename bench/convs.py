@@ -17,7 +17,7 @@ import torch
 from pairwise import LARGE
 
 from mono3r.models import PairwiseConfig, PairwiseNet
-from mono3r.models.cpu_inference import WinogradConv2d, optimize_for_cpu_inference_
+from mono3r.models.cpu_inference import WINOGRAD_MIN_CHANNELS, WinogradConv2d, optimize_for_cpu_inference_
 from mono3r.models.memory import activations_in_heap
 
 # (C_in, C_out, H = W, batch, padding_mode): DPT at 224 for 2 views, then MoGe v1's head at 224.
@@ -76,7 +76,7 @@ def main():
         net = PairwiseNet(PairwiseConfig(**LARGE, img_size=(512, 512), head_type="dpt")).eval()
         for h, w in ((224, 224), (384, 512)):
             heads = {}
-            for name, channels in (("direct", 0), ("winograd", 96)):
+            for name, channels in (("direct", 0), ("winograd", WINOGRAD_MIN_CHANNELS)):
                 heads[name] = copy.deepcopy(net.downstream_head1)
                 optimize_for_cpu_inference_(heads[name], winograd_min_channels=channels)
             n = (h // 16) * (w // 16)

@@ -25,7 +25,7 @@ from monocular import VITL_V1
 from pairwise import LARGE
 
 from mono3r.models import MoGeV1, Mono3R, PairwiseConfig, PairwiseNet
-from mono3r.models.cpu_inference import optimize_for_cpu_inference_
+from mono3r.models.cpu_inference import WINOGRAD_MIN_CHANNELS, optimize_for_cpu_inference_
 from mono3r.multiview import StagedModel, global_align, make_pairs, run_pairs
 
 
@@ -42,7 +42,7 @@ def random_weights_(module: torch.nn.Module, convert: bool, winograd: bool = Tru
         b.fill_(0.5)
     module.eval()
     if convert:
-        optimize_for_cpu_inference_(module, **({} if winograd else {"winograd_min_channels": 0}))
+        optimize_for_cpu_inference_(module, winograd_min_channels=WINOGRAD_MIN_CHANNELS if winograd else 0)
     return module
 
 

@@ -31,10 +31,13 @@ import collections
 import torch
 from torch import nn
 
-from .winograd import supports_winograd, winograd_conv3x3, winograd_transforms, winograd_weights
+from .winograd import supports_winograd, winograd_conv3x3, winograd_weights
 
 # The row count the packing is tuned for; any row count is computed correctly.
 _PACK_ROWS = 392
+# Fewest input and output channels of a conv made a WinogradConv2d: with 64 its transforms cost
+# more than they save (bench/convs.py).
+WINOGRAD_MIN_CHANNELS = 96
 
 
 def cpu_packing_available() -> bool:
@@ -111,16 +114,13 @@ class WinogradConv2d(InferenceLayer):
         self.in_channels, self.out_channels = conv.in_channels, conv.out_channels
         self.padding_mode = conv.padding_mode
         self.dtype = torch.float32
-        in_t, out_t = winograd_transforms()
         self.register_buffer("u", winograd_weights(conv.weight), persistent=False)
         bias = None if conv.bias is None else conv.bias.detach().clone()
         self.register_buffer("bias", bias, persistent=False)
-        self.register_buffer("in_t", in_t, persistent=False)
-        self.register_buffer("out_t", out_t, persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         self._check(x)
-        return winograd_conv3x3(x, self.u, self.bias, self.in_t, self.out_t, self.padding_mode)
+        return winograd_conv3x3(x, self.u, self.bias, self.padding_mode)
 
     def extra_repr(self) -> str:
         return f"{self.in_channels}, {self.out_channels}, kernel_size=3, padding=1, padding_mode={self.padding_mode}"
@@ -155,15 +155,16 @@ def _replace_(module: nn.Module, wanted, make) -> int:
     return n_made
 
 
-def optimize_for_cpu_inference_(module: nn.Module, min_features: int = 256, winograd_min_channels: int = 96) -> int:
+def optimize_for_cpu_inference_(
+    module: nn.Module, min_features: int = 256, winograd_min_channels: int = WINOGRAD_MIN_CHANNELS
+) -> int:
     """Convert ``module`` in place for CPU inference (see the module docstring); puts it in
     eval mode.
 
     Every CPU ``nn.Linear`` whose weight is float32 or bfloat16 and whose in/out widths are at
     least ``min_features`` becomes a :class:`PackedLinear` (smaller GEMMs are too short for
     packing to pay). Every float32 3x3 stride-1 conv with at least ``winograd_min_channels``
-    input and output channels becomes a :class:`~mono3r.models.winograd.WinogradConv2d` (with
-    64 channels its transforms cost more than they save; ``0`` disables it); the other conv
+    input and output channels becomes a :class:`WinogradConv2d` (``0`` disables it); the other conv
     weights become channels-last. Returns the number of replaced layers; where
     :func:`cpu_packing_available` is false the linear layers stay as they are.
     """

@@ -27,6 +27,8 @@ are in the converted models.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -71,30 +73,30 @@ def winograd_weights(weight: torch.Tensor) -> torch.Tensor:
     return u.float().reshape(o, c, 36).permute(2, 1, 0).contiguous()
 
 
+@functools.cache
 def winograd_transforms() -> tuple[torch.Tensor, torch.Tensor]:
     """The tile transforms ``(36, 36)`` input (``B^T . B``) and ``(16, 36)`` output (``A^T . A``),
-    float32, acting on row-major flattened tiles."""
-    bt, at = torch.tensor(_BT, dtype=torch.float64), torch.tensor(_AT, dtype=torch.float64)
-    # Row-major flattening of a 6x6 (4x4) tile: kron(M, M) applies M along both tile axes.
-    return torch.kron(bt, bt).float(), torch.kron(at, at).float()
+    float32, acting on row-major flattened tiles. Built once per process; read-only."""
+    with torch.inference_mode(False):  # plain tensors, whichever mode the first call is made in
+        bt, at = torch.tensor(_BT, dtype=torch.float64), torch.tensor(_AT, dtype=torch.float64)
+        # Row-major flattening of a 6x6 (4x4) tile: kron(M, M) applies M along both tile axes.
+        return torch.kron(bt, bt).float(), torch.kron(at, at).float()
 
 
 def winograd_conv3x3(
     x: torch.Tensor,
     u: torch.Tensor,
     bias: torch.Tensor | None,
-    in_t: torch.Tensor,
-    out_t: torch.Tensor,
     padding_mode: str = "zeros",
 ) -> torch.Tensor:
     """``F.conv2d(x, w, bias, padding=1)`` for ``u = winograd_weights(w)``.
 
-    ``x (N, C_in, H, W)`` float32; ``u (36, C_in, C_out)``; ``in_t (36, 36)`` and
-    ``out_t (16, 36)`` are the tile transforms (:func:`winograd_transforms`). ``padding_mode``:
-    ``'zeros'`` or ``'replicate'``. Returns ``(N, C_out, H, W)``, channels-last.
+    ``x (N, C_in, H, W)`` float32; ``u (36, C_in, C_out)``; ``padding_mode``: ``'zeros'`` or
+    ``'replicate'``. Returns ``(N, C_out, H, W)``, channels-last.
     """
     n, c, h, w = x.shape
     o = u.shape[2]
+    in_t, out_t = winograd_transforms()
     th, tw = -(-h // TILE), -(-w // TILE)
     # 1 pixel of padding before, and after enough for whole tiles: those extra rows and
     # columns only reach outputs that are cropped away below.

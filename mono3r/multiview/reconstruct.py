@@ -11,7 +11,7 @@ import torch
 from ..io.images import View, load_images
 from ..io.scene import Scene
 from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
-from ..models.cpu_inference import optimize_for_cpu_inference_
+from ..models.cpu_inference import WINOGRAD_MIN_CHANNELS, optimize_for_cpu_inference_
 from .align import global_align
 from .inference import StagedModel, pair_bytes, run_pairs
 from .pairs import make_pairs, max_images_for
@@ -80,7 +80,7 @@ def staged_model(
         elif half is not None:
             module.half_precision_(half, heads=half_heads)
         if cpu:
-            optimize_for_cpu_inference_(module, **({} if winograd else {"winograd_min_channels": 0}))
+            optimize_for_cpu_inference_(module, winograd_min_channels=WINOGRAD_MIN_CHANNELS if winograd else 0)
         return module
 
     def pairwise():
