@@ -73,7 +73,9 @@ def _cmd_synth(args) -> int:
     import time
 
     from .data.dataset import write_dataset
+    from .data.splits import check_seeds
 
+    check_seeds(args.split, args.seed, args.scenes)
     t0 = time.perf_counter()
     index = write_dataset(
         args.out,
@@ -83,6 +85,7 @@ def _cmd_synth(args) -> int:
         seed=args.seed,
         size=(args.height, args.width),
         progress=not args.quiet,
+        vary_difficulty=args.vary_difficulty,
     )
     dt = time.perf_counter() - t0
     n = args.scenes * args.views
@@ -118,39 +121,85 @@ def _cmd_eval(args) -> int:
     return 0
 
 
-def _cmd_train(args) -> int:
-    from .data import PairDataset, dust3r_dataset
-    from .models import Mono3R
-    from .train import TrainConfig, train
+def _parse_data(specs: list[str]) -> list[tuple[str, float]]:
+    """``DIR`` or ``DIR:WEIGHT`` -> ``(DIR, weight)``."""
+    out = []
+    for spec in specs:
+        root, sep, w = spec.rpartition(":")
+        if not sep or not root:
+            root, w = spec, "1"
+        try:
+            weight = float(w)
+        except ValueError:
+            root, weight = spec, 1.0
+        if not (weight > 0 and weight < float("inf")):
+            raise ValueError(f"--data {spec!r}: the weight after ':' must be a positive number")
+        out.append((root, weight))
+    return out
 
-    if args.init:
-        model = Mono3R.load(args.init)
+
+def _cmd_train(args) -> int:
+
+    from .checkpoints import load_monocular, load_pairwise
+    from .data import DatasetMix, PairDataset, dust3r_dataset
+    from .models import Mono3R
+    from .train import Mono3RTask, MonocularTask, PairwiseTask, StageSpec, TrainConfig, train
+
+    spec = StageSpec(
+        args.stage,
+        train_decoder_blocks=args.train_decoder_blocks,
+        trainable=args.trainable,
+        refine_iters=args.refine_iters,
+    )
+    if args.stage == "pairwise":
+        task = PairwiseTask(spec, load_pairwise(args.init) if args.init else None)
+        if args.train_decoder_blocks is not None and not args.init:
+            raise ValueError("--train-decoder-blocks with --stage pairwise fine-tunes a trained network: give --init")
+    elif args.stage == "monocular":
+        task = MonocularTask(spec, load_monocular(args.init) if args.init else None)
     else:
-        if not (args.checkpoint and args.mono):
-            raise ValueError("train needs --init MONO3R or both --checkpoint (DUSt3R, DPT head) and --mono (MoGe)")
-        model = Mono3R.from_checkpoints(pairwise=args.checkpoint, monocular=args.mono)
+        if args.init:
+            m = Mono3R.load(args.init)
+            task = Mono3RTask(spec, m.pairwise, m.monocular, m.refiner)
+        elif args.pairwise and args.monocular:
+            task = Mono3RTask(spec, load_pairwise(args.pairwise), load_monocular(args.monocular))
+        else:
+            raise ValueError("--stage mono3r needs --pairwise CKPT and --monocular CKPT (or --init MONO3R)")
     res = (args.size, args.size)
-    if args.dataset == "synthetic":
-        data = PairDataset(args.data, resolution=res, seed=args.seed)
-    else:
-        data = dust3r_dataset(args.dataset, args.data, resolution=res, seed=args.seed)
+    sets, weights = [], []
+    for root, w in _parse_data(args.data):
+        if args.dataset == "synthetic":
+            sets.append(PairDataset(root, resolution=res, seed=args.seed))
+        else:
+            sets.append(dust3r_dataset(args.dataset, root, resolution=res, seed=args.seed))
+        weights.append(w)
+    data = DatasetMix(sets, weights, epoch_size=args.epoch_size, seed=args.seed)
     cfg = TrainConfig(
         out=args.out,
         steps=args.steps,
         batch_size=args.batch_size,
         lr=args.lr,
+        warmup=args.warmup,
+        weight_decay=args.weight_decay,
         seed=args.seed,
         save_every=args.save_every,
+        log_every=args.log_every,
+        time_budget_s=args.time_budget,
         device=args.device,
+        precision=args.precision,
         num_workers=args.workers,
     )
-    result = train(model, data, cfg, resume=not args.no_resume, progress=not args.quiet)
+    result = train(task, data, cfg, resume=not args.no_resume, progress=not args.quiet)
     h = result["history"]
-    if h and int(os.environ.get("RANK", "0")) == 0:
+    if int(os.environ.get("RANK", "0")) == 0:
+        first = f"loss {h[0]['loss']:.4f} -> {h[-1]['loss']:.4f}; " if h else ""
         print(
-            f"{result['steps']} steps; loss {h[0]['loss']:.4f} -> {h[-1]['loss']:.4f}; checkpoint "
-            f"{Path(args.out) / 'last.safetensors'}"
+            f"{args.stage}: {result['steps']} steps ({result['stopped']}); {first}"
+            f"{result['pairs_per_s']:.2f} pairs/s; {len(data)} pairs in {len(sets)} dataset(s)"
         )
+        print(f"  model  -> {Path(args.out) / 'model.safetensors'}")
+        print(f"  state  -> {Path(args.out) / 'state.safetensors'} (resume: run the same command again)")
+        print(f"  log    -> {Path(args.out) / 'log.jsonl'}, curves -> {Path(args.out) / 'curves.png'}")
     return 0
 
 
@@ -169,6 +218,19 @@ def _cmd_view(args) -> int:
     if not args.no_browser:
         webbrowser.open(html.resolve().as_uri())
     return 0
+
+
+def _int_at_least(lo: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"{v} is below the minimum {lo}")
+        return v
+
+    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -206,14 +268,25 @@ def build_parser() -> argparse.ArgumentParser:
     rec.set_defaults(func=_cmd_reconstruct)
 
     syn = sub.add_parser("synth", help="render a synthetic dataset with exact ground truth")
-    syn.add_argument("--out", required=True)
-    syn.add_argument("--scenes", type=int, default=10)
-    syn.add_argument("--views", type=int, default=8)
-    syn.add_argument("--kind", choices=["indoor", "object", "outdoor", "mixed"], default="indoor")
-    syn.add_argument("--seed", type=int, default=0)
-    syn.add_argument("--height", type=int, default=224)
-    syn.add_argument("--width", type=int, default=224)
-    syn.add_argument("--quiet", action="store_true")
+    syn.add_argument("--out", required=True, help="output folder")
+    syn.add_argument("--scenes", type=int, default=10, help="number of scenes (default 10)")
+    syn.add_argument("--views", type=int, default=8, help="views per scene (default 8)")
+    syn.add_argument(
+        "--kind", choices=["indoor", "object", "outdoor", "mixed"], default="indoor", help="scene kind (default indoor)"
+    )
+    syn.add_argument("--seed", type=int, default=0, help="seed of the first scene; scene k uses seed + k (default 0)")
+    syn.add_argument(
+        "--split",
+        choices=["train", "eval", "examples"],
+        default="train",
+        help="seed range the seeds must lie in (mono3r.data.splits; default train)",
+    )
+    syn.add_argument(
+        "--vary-difficulty", action="store_true", help="draw each scene's texture mix, lighting etc. from its seed"
+    )
+    syn.add_argument("--height", type=int, default=224, help="image height in pixels (default 224)")
+    syn.add_argument("--width", type=int, default=224, help="image width in pixels (default 224)")
+    syn.add_argument("--quiet", action="store_true", help="no progress bar")
     syn.set_defaults(func=_cmd_synth)
 
     ev = sub.add_parser("eval", help="evaluate on a benchmark (paper metrics, per-sequence JSON, summary table)")
@@ -232,27 +305,61 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--quiet", action="store_true")
     ev.set_defaults(func=_cmd_eval)
 
-    tr = sub.add_parser("train", help="train Mono3R (MoGe frozen; last 2 decoder blocks, heads, refiner)")
-    tr.add_argument("--data", required=True, help="dataset root")
+    tr = sub.add_parser(
+        "train",
+        help="train a stage of Mono3R: pairwise (DUSt3R), monocular (MoGe) or mono3r (the paper's refinement)",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    tr.add_argument("--stage", choices=["pairwise", "monocular", "mono3r"], required=True, help="what to train")
+    tr.add_argument(
+        "--data", required=True, action="append", help="dataset root, optionally DIR:WEIGHT; repeat to mix datasets"
+    )
     tr.add_argument(
         "--dataset",
         default="synthetic",
         choices=["synthetic", "co3d", "scannetpp", "arkitscenes", "blendedmvs", "megadepth", "waymo", "staticthings3d"],
+        help="layout of every --data root",
     )
-    tr.add_argument("--checkpoint", help="DUSt3R checkpoint with a DPT head")
-    tr.add_argument("--mono", help="MoGe model.pt")
-    tr.add_argument("--init", help="start from a Mono3R checkpoint instead")
-    tr.add_argument("--out", required=True)
-    tr.add_argument("--steps", type=int, default=1000)
-    tr.add_argument("--batch-size", type=int, default=4)
-    tr.add_argument("--lr", type=float, default=1e-4)
-    tr.add_argument("--size", type=int, default=224)
-    tr.add_argument("--save-every", type=int, default=500)
-    tr.add_argument("--workers", type=int, default=0)
-    tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--device", default="cpu")
-    tr.add_argument("--no-resume", action="store_true")
-    tr.add_argument("--quiet", action="store_true")
+    tr.add_argument("--out", required=True, help="run folder: state, model, log, curves")
+    tr.add_argument(
+        "--init",
+        help="start from this checkpoint (pairwise: DUSt3R to fine-tune; monocular: MoGe; mono3r: Mono3R); "
+        "default: random init for pairwise/monocular",
+    )
+    tr.add_argument("--pairwise", help="mono3r stage: trained pairwise checkpoint (DPT head)")
+    tr.add_argument("--monocular", help="mono3r stage: trained MoGe checkpoint (frozen)")
+    tr.add_argument("--refine-iters", type=_int_at_least(1), default=2, help="mono3r: refinement iterations N")
+    tr.add_argument(
+        "--train-decoder-blocks",
+        type=_int_at_least(0),
+        default=None,
+        help="last K decoder blocks of each view trained (0: none). mono3r default 2; pairwise with --init: "
+        "fine-tune K blocks + heads (default without --init: the whole network)",
+    )
+    tr.add_argument(
+        "--trainable",
+        choices=["paper", "heads-refiner", "refiner"],
+        default="paper",
+        help="mono3r: K decoder blocks + heads + refiner (paper), heads + refiner (Opt.1), refiner only (Opt.2)",
+    )
+    tr.add_argument("--steps", type=_int_at_least(1), default=1000, help="optimizer steps in all")
+    tr.add_argument("--batch-size", type=_int_at_least(1), default=8, help="pairs per step and rank")
+    tr.add_argument("--lr", type=float, default=3e-4, help="peak learning rate (AdamW)")
+    tr.add_argument("--warmup", type=_int_at_least(1), default=100, help="linear warmup steps before the cosine")
+    tr.add_argument("--weight-decay", type=float, default=0.05, help="AdamW weight decay (not on norms/biases)")
+    tr.add_argument("--epoch-size", type=_int_at_least(1), help="pairs per epoch over the mix (default: all)")
+    tr.add_argument("--size", type=int, default=224, help="training crop (square, pixels)")
+    tr.add_argument("--save-every", type=_int_at_least(1), default=200, help="steps between checkpoints")
+    tr.add_argument("--log-every", type=_int_at_least(1), default=10, help="steps between log records")
+    tr.add_argument("--time-budget", type=float, help="seconds; stop cleanly with a checkpoint when exceeded")
+    tr.add_argument("--workers", type=_int_at_least(0), default=0, help="data-loader worker processes")
+    tr.add_argument("--seed", type=int, default=0, help="seed of data order, crops and init")
+    tr.add_argument("--device", default="cpu", help="cpu | cuda (cuda:LOCAL_RANK under torchrun) | cuda:N")
+    tr.add_argument(
+        "--precision", choices=["auto", "fp32", "bf16"], default="auto", help="auto: bf16 autocast where native"
+    )
+    tr.add_argument("--no-resume", action="store_true", help="start over even if OUT has a training state")
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=_cmd_train)
 
     vw = sub.add_parser("view", help="open a reconstruction (output folder or scene.npz) in the browser viewer")

@@ -1,4 +1,5 @@
-"""The training loop: the paper's freezing, a decreasing loss, checkpoints, resume, torchrun DDP."""
+"""Training: the three stages, exact resume, one atomic state file, freezing, schedule, data mix,
+the MoGe objective, and torchrun DDP."""
 
 from __future__ import annotations
 
@@ -7,13 +8,27 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
+import safetensors
 import torch
-from conftest import REPO_ROOT, tiny_checkpoint_args, tiny_checkpoints
+from conftest import REPO_ROOT, parity_file, tiny_checkpoints
 
-from mono3r.data import PairDataset, write_dataset
-from mono3r.models import Mono3R
-from mono3r.train import TrainConfig, train
+from mono3r.checkpoints import load_monocular, load_pairwise
+from mono3r.data import DatasetMix, PairDataset, write_dataset
+from mono3r.train import (
+    MINI_MONOCULAR,
+    MINI_PAIRWISE,
+    Mono3RTask,
+    MonocularTask,
+    PairwiseTask,
+    StageSpec,
+    TrainConfig,
+    moge_loss,
+    train,
+)
+from mono3r.train.loop import lr_factor
+from mono3r.train.losses import fit_scale_zshift
 
 
 @pytest.fixture(scope="module")
@@ -23,39 +38,218 @@ def data(tmp_path_factory):
     return root
 
 
-def _model():
-    return Mono3R.from_checkpoints(**tiny_checkpoints())
+def _pairs(data, seed=0):
+    return PairDataset(data, resolution=(32, 32), seed=seed)
 
 
-def test_train_decreases_loss_freezes_and_resumes(data, tmp_path):
-    model = _model()
-    before = {k: v.clone() for k, v in model.state_dict().items()}
-    ds = PairDataset(data, resolution=(32, 32), jitter=False)
-    cfg = TrainConfig(out=str(tmp_path), steps=8, batch_size=2, lr=1e-3, save_every=4)
-    res = train(model, ds, cfg, resume=False, progress=False)
+def _pairwise_task(**kw):
+    return PairwiseTask(StageSpec("pairwise", **kw), load_pairwise(tiny_checkpoints()["pairwise"]))
+
+
+def _mono3r_task(**kw):
+    ck = tiny_checkpoints()
+    return Mono3RTask(StageSpec("mono3r", **kw), load_pairwise(ck["pairwise"]), load_monocular(ck["monocular"]))
+
+
+def _cfg(out, steps, **kw):
+    base = dict(batch_size=2, lr=1e-3, warmup=2, save_every=100, log_every=1)
+    return TrainConfig(out=str(out), steps=steps, **(base | kw))
+
+
+def _weights(model):
+    return {k: v.clone() for k, v in model.state_dict().items()}
+
+
+@pytest.mark.parametrize("make", [_pairwise_task, _mono3r_task], ids=["pairwise", "mono3r"])
+def test_resume_matches_an_uninterrupted_run(data, tmp_path, make):
+    """4 steps straight == 2 steps, a fresh process state (new model object), resume to 4."""
+    torch.manual_seed(0)
+    a = make()
+    ra = train(a, _pairs(data), _cfg(tmp_path / "a", 4), resume=False, progress=False)
+    torch.manual_seed(0)
+    b = make()
+    train(b, _pairs(data), _cfg(tmp_path / "b", 2), resume=False, progress=False)
+    torch.manual_seed(123)  # the resumed run must not depend on the caller's RNG
+    c = make()
+    rc = train(c, _pairs(data), _cfg(tmp_path / "b", 4), progress=False)
+    wa, wc = a.model.state_dict(), c.model.state_dict()
+    assert all(torch.equal(wa[k], wc[k]) for k in wa), [k for k in wa if not torch.equal(wa[k], wc[k])][:5]
+    assert [h["loss"] for h in rc["history"]] == [h["loss"] for h in ra["history"]]
+    logged = [json.loads(line)["step"] for line in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
+    assert logged == [1, 2, 3, 4]
+    # a resume that drops the optimizer state diverges: the test above would see it
+    d = make()
+    train(d, _pairs(data), _cfg(tmp_path / "d", 2), resume=False, progress=False)
+    (tmp_path / "d" / "state.safetensors").unlink()
+    d2 = make()
+    d2.model.load_state_dict(d.model.state_dict())
+    train(d2, _pairs(data), _cfg(tmp_path / "d", 4), progress=False)
+    wd = d2.model.state_dict()
+    assert not all(torch.equal(wa[k], wd[k]) for k in wa)
+
+
+def test_fixed_seed_gives_identical_losses(data, tmp_path):
+    runs = []
+    for k in range(2):
+        torch.manual_seed(0)
+        r = train(_pairwise_task(), _pairs(data), _cfg(tmp_path / f"r{k}", 3), resume=False, progress=False)
+        runs.append([h["loss"] for h in r["history"]])
+    assert runs[0] == runs[1]
+
+
+def test_state_is_one_atomic_file(data, tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    task = _pairwise_task()
+    train(task, _pairs(data), _cfg(out, 2, save_every=1), resume=False, progress=False)
+    state = out / "state.safetensors"
+    with safetensors.safe_open(str(state), "pt") as f:
+        keys = set(f.keys())
+        header = json.loads(f.metadata()["mono3r_train"])
+    assert header["step"] == 2 and "rng.torch" in keys
+    assert any(k.startswith("model.") for k in keys) and any(k.endswith(".exp_avg_sq") for k in keys)
+    before = state.read_bytes()
+    # a kill while the next state is written leaves the previous one whole, and no temp file
+    import mono3r.train.state as st
+
+    def dying(tensors, path, metadata=None):
+        open(path, "wb").write(b"partial")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(st, "save_file", dying)
+    with pytest.raises(KeyboardInterrupt):
+        train(_pairwise_task(), _pairs(data), _cfg(out, 3, save_every=1), progress=False)
+    assert state.read_bytes() == before
+    assert not list(out.glob(".*tmp"))
+
+
+def test_resume_refuses_other_settings(data, tmp_path):
+    train(_pairwise_task(), _pairs(data), _cfg(tmp_path, 1), resume=False, progress=False)
+    with pytest.raises(ValueError, match="other settings"):
+        train(_pairwise_task(train_decoder_blocks=1), _pairs(data), _cfg(tmp_path, 2), progress=False)
+
+
+def _trainable(model):
+    return {n for n, p in model.named_parameters() if p.requires_grad}
+
+
+@pytest.mark.parametrize(
+    "kw, blocks, heads",
+    [
+        (dict(trainable="paper"), 2, True),
+        (dict(trainable="paper", train_decoder_blocks=1), 1, True),
+        (dict(trainable="paper", train_decoder_blocks=0), 0, True),
+        (dict(trainable="heads-refiner"), 0, True),
+        (dict(trainable="refiner"), 0, False),
+    ],
+)
+def test_mono3r_stage_trains_exactly_its_parameters(kw, blocks, heads):
+    task = _mono3r_task(**kw)
+    model = task.model
+    n = len(model.pairwise.dec_blocks)
+    expected = set()
+    for name, _ in model.named_parameters():
+        part = name.split(".")
+        if part[0] == "refiner":
+            expected.add(name)
+        elif part[0] == "pairwise":
+            if part[1] in ("dec_blocks", "dec_blocks2") and int(part[2]) >= n - blocks:
+                expected.add(name)
+            elif part[1] == "dec_norm" and blocks > 0:
+                expected.add(name)
+            elif part[1].startswith("downstream_head") and heads and "refinenet4.resConfUnit1" not in name:
+                expected.add(name)
+    assert _trainable(model) == expected
+
+
+def test_mono3r_stage_updates_only_trainable_parameters(data, tmp_path):
+    task = _mono3r_task(train_decoder_blocks=1)
+    before = {n: p.detach().clone() for n, p in task.model.named_parameters()}
+    train(task, _pairs(data), _cfg(tmp_path, 2), resume=False, progress=False)
+    after = dict(task.model.named_parameters())
+    trainable = _trainable(task.model)
+    for k in before:
+        if k in trainable:
+            assert not torch.equal(before[k], after[k]) or k.endswith("refinenet4.resConfUnit1.conv1.bias"), k
+        else:
+            assert torch.equal(before[k], after[k]), f"frozen {k} changed"
+
+
+def test_pairwise_stage_from_scratch_and_fine_tune():
+    scratch = PairwiseTask(StageSpec("pairwise"))
+    assert scratch.model.cfg == MINI_PAIRWISE
+    assert all(p.requires_grad for n, p in scratch.model.named_parameters() if "refinenet4.resConfUnit1" not in n)
+    tuned = _pairwise_task(train_decoder_blocks=0)
+    names = _trainable(tuned.model)
+    assert names and all(n.startswith("downstream_head") for n in names)
+    with pytest.raises(ValueError, match="train_decoder_blocks"):
+        _pairwise_task(train_decoder_blocks=99)
+
+
+def test_monocular_stage_learns(data, tmp_path):
+    task = MonocularTask(StageSpec("monocular"), load_monocular(tiny_checkpoints()["monocular"]))
+    cfg = TrainConfig(out=str(tmp_path), steps=12, batch_size=2, lr=3e-3, warmup=1, log_every=1)
+    res = train(task, _pairs(data), cfg, resume=False, progress=False)
     losses = [h["loss"] for h in res["history"]]
-    assert len(losses) == 8 and sum(losses[-3:]) / 3 < sum(losses[:3]) / 3
-    after = model.state_dict()
-    assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("monocular."))
-    assert torch.equal(before["pairwise.enc_blocks.0.attn.qkv.weight"], after["pairwise.enc_blocks.0.attn.qkv.weight"])
-    assert torch.equal(before["pairwise.dec_blocks.7.mlp.fc1.weight"], after["pairwise.dec_blocks.7.mlp.fc1.weight"])
-    assert not torch.equal(
-        before["pairwise.dec_blocks.9.mlp.fc1.weight"], after["pairwise.dec_blocks.9.mlp.fc1.weight"]
-    )
-    assert not torch.equal(before["refiner.delta_head.2.weight"], after["refiner.delta_head.2.weight"])
-    assert (tmp_path / "last.safetensors").is_file() and (tmp_path / "train_state.pt").is_file()
-    # resume: a fresh model continues from step 8
-    resumed = _model()
-    res2 = train(resumed, ds, TrainConfig(out=str(tmp_path), steps=10, batch_size=2, lr=1e-3), progress=False)
-    assert [h["step"] for h in res2["history"]] == list(range(1, 11))
-    assert res2["history"][:8] == res["history"]
-    reloaded = Mono3R.load(tmp_path / "last.safetensors")
-    assert torch.equal(reloaded.refiner.delta_head[2].weight, resumed.refiner.delta_head[2].weight)
-    assert not torch.equal(reloaded.refiner.delta_head[2].weight, after["refiner.delta_head.2.weight"])
+    assert np.mean(losses[-3:]) < np.mean(losses[:3])
+    assert load_monocular(tmp_path / "model.safetensors").version == 1
+
+
+def test_mini_configs_fit_the_size_budget():
+    from mono3r.models import PairwiseNet
+    from mono3r.models.monocular import MoGeV1
+
+    n = PairwiseNet(MINI_PAIRWISE).num_parameters() + sum(p.numel() for p in MoGeV1(**MINI_MONOCULAR).parameters())
+    assert n * 2 < 40e6  # fp16 bytes of the two branches, refiner aside
+
+
+def test_fit_scale_zshift_is_robust_and_exact():
+    g = torch.Generator().manual_seed(0)
+    q = torch.rand(3, 500, 3, generator=g) + torch.tensor([0, 0, 1.0])
+    p = (q - torch.tensor([0, 0, 0.4])) / 2.5
+    p[:, :25] += 5 * torch.rand(3, 25, 3, generator=g)  # 5 % gross outliers
+    s, t = fit_scale_zshift(p, q, torch.ones(3, 500, dtype=torch.bool))
+    assert torch.allclose(s, torch.full((3,), 2.5), atol=1e-4) and torch.allclose(t, torch.full((3,), 0.4), atol=1e-4)
+
+
+def test_moge_loss_zero_for_perfect_prediction_and_counts_mask_errors():
+    g = torch.Generator().manual_seed(1)
+    gt = torch.rand(2, 6, 6, 3, generator=g) + torch.tensor([0, 0, 2.0])
+    valid = torch.rand(2, 6, 6, generator=g) > 0.3
+    pred = gt * 0.5 - torch.tensor([0, 0, 0.3])  # affine: scale and z-shift only
+    res = moge_loss(pred, valid.float(), gt, valid)
+    assert res.total.item() < 1e-5
+    wrong = moge_loss(pred, 1 - valid.float(), gt, valid)
+    assert wrong.mask.item() == pytest.approx(1.0)
+    shifted = pred.clone()
+    shifted[..., 0] += 0.1  # an x shift is not an allowed affine freedom: it costs
+    assert moge_loss(shifted, valid.float(), gt, valid).points.item() > 1e-3
+
+
+def test_lr_schedule_warmup_then_cosine():
+    cfg = TrainConfig(out="x", steps=110, warmup=10, min_lr_ratio=0.1)
+    assert lr_factor(0, cfg) == pytest.approx(0.1) and lr_factor(9, cfg) == pytest.approx(1.0)
+    assert lr_factor(10, cfg) == pytest.approx(1.0) and lr_factor(110, cfg) == pytest.approx(0.1)
+    assert lr_factor(60, cfg) == pytest.approx(0.55)
+
+
+def test_dataset_mix_follows_weights_and_reshuffles_each_epoch(data):
+    a, b = _pairs(data, seed=0), _pairs(data, seed=1)
+    mix = DatasetMix([a, b], [3, 1], epoch_size=400, seed=0)
+    order = mix.epoch_order(0)
+    from_a = sum(i < len(a) for i in order)
+    assert len(order) == 400 and from_a == 300
+    assert order != mix.epoch_order(1) and order == DatasetMix([a, b], [3, 1], epoch_size=400).epoch_order(0)
+    a.set_epoch(0)
+    x0 = a[0][0]["img"]
+    a.set_epoch(1)
+    assert not torch.equal(x0, a[0][0]["img"])  # new crops each epoch
+    with pytest.raises(ValueError, match="weight"):
+        DatasetMix([a], [0])
 
 
 def test_torchrun_two_processes(data, tmp_path):
     out = tmp_path / "ddp"
+    ck = tiny_checkpoints()
     cmd = [
         sys.executable,
         "-m",
@@ -66,22 +260,31 @@ def test_torchrun_two_processes(data, tmp_path):
         "-m",
         "mono3r.cli",
         "train",
+        "--stage",
+        "mono3r",
         "--data",
         str(data),
-        *tiny_checkpoint_args(),
+        "--pairwise",
+        str(ck["pairwise"]),
+        "--monocular",
+        str(ck["monocular"]),
         "--out",
         str(out),
         "--steps",
         "2",
         "--batch-size",
         "1",
+        "--warmup",
+        "1",
+        "--log-every",
+        "1",
         "--size",
         "32",
         "--quiet",
-        "--no-resume",
     ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert (out / "last.safetensors").is_file()
-    assert [h["step"] for h in json.loads((out / "history.json").read_text())] == [1, 2]
+    assert (out / "model.safetensors").is_file() and (out / "curves.png").is_file()
+    assert [json.loads(x)["step"] for x in (out / "log.jsonl").read_text().splitlines()] == [1, 2]
+    assert parity_file("dust3r", "models", "tiny_dpt.pth").is_file()

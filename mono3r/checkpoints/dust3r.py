@@ -22,6 +22,7 @@ import torch
 from ..models.pairwise import PairwiseConfig, PairwiseNet
 from .errors import CheckpointError, safe_torch_load
 from .model_string import ModelStringError, parse_model_string
+from .registry import resolve_checkpoint
 from .state_dict import load_strict, read_ours, read_safetensors, save_ours
 
 # kwargs upstream accepts that have no effect on weights or inference.
@@ -110,7 +111,7 @@ def read_hf_folder(path) -> tuple[PairwiseConfig, dict]:
 
 def detect_format(path) -> str:
     """``'hf'``, ``'pth'``, ``'ours'`` or ``'moge'`` from the path and its contents."""
-    path = Path(path)
+    path = resolve_checkpoint(path)
     if path.is_dir():
         return "hf"
     if not path.exists():

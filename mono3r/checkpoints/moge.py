@@ -16,6 +16,7 @@ import torch
 
 from ..models.monocular import MoGeV1, MoGeV2
 from .errors import CheckpointError, safe_torch_load
+from .registry import resolve_checkpoint
 from .state_dict import load_strict, read_ours, save_ours
 
 _LEGACY_IGNORED = {"output_mask", "split_head"}
@@ -77,8 +78,8 @@ def read_moge_pt(path, ckpt: dict | None = None) -> tuple[int, dict, dict]:
 
 def load_monocular(path, device: str | torch.device = "cpu", model_kwargs: dict | None = None) -> MoGeV1 | MoGeV2:
     """Load MoGe v1 or v2 from a released ``model.pt`` or from our ``.safetensors`` format."""
-    path = Path(path)
-    if path.is_file() and path.read_bytes()[:2] == b"PK":
+    path = resolve_checkpoint(path)
+    if path.is_file() and _starts_with(path, b"PK"):
         version, config, state = read_moge_pt(path)
     else:
         kind, info, state = read_ours(path)
@@ -91,3 +92,8 @@ def load_monocular(path, device: str | torch.device = "cpu", model_kwargs: dict 
 
 def save_monocular(model: MoGeV1 | MoGeV2, path) -> Path:
     return save_ours(path, model, "monocular", {"version": model.version, "model_config": model.config})
+
+
+def _starts_with(path: Path, magic: bytes) -> bool:
+    with open(path, "rb") as f:
+        return f.read(len(magic)) == magic

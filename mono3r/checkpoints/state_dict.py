@@ -83,7 +83,9 @@ def load_strict(path, model: nn.Module, state: dict[str, torch.Tensor]) -> nn.Mo
 def read_safetensors(path, prefix: str | None = None) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
     """Tensors and header metadata of a ``.safetensors`` file; with ``prefix``, only the tensors
     whose names start with it (read selectively, the rest never leaves the disk), prefix removed."""
-    path = Path(path)
+    from .registry import resolve_checkpoint
+
+    path = resolve_checkpoint(path)
     if not path.is_file():
         raise CheckpointError(path, "no such file")
     try:

@@ -1,9 +1,10 @@
 """Synthetic scenes, training datasets and loaders."""
 
-from .dataset import PairDataset, ViewPairDataset, dust3r_dataset, write_dataset
+from .dataset import DatasetMix, PairDataset, ViewPairDataset, dust3r_dataset, write_dataset
 from .synthetic import SURFACE_CLASSES, Difficulty, SyntheticView, render_scene
 
 __all__ = [
+    "DatasetMix",
     "SURFACE_CLASSES",
     "Difficulty",
     "PairDataset",

@@ -55,9 +55,21 @@ def write_scene(views: list[SyntheticView], folder: Path) -> None:
 
 
 def write_dataset(
-    out, scenes: int, views: int, kind: str = "indoor", seed: int = 0, size=(224, 224), progress: bool = True
+    out,
+    scenes: int,
+    views: int,
+    kind: str = "indoor",
+    seed: int = 0,
+    size=(224, 224),
+    progress: bool = True,
+    vary_difficulty: bool = False,
 ) -> Path:
-    """Render and write ``scenes`` scenes of ``views`` views each; returns the index path."""
+    """Render and write ``scenes`` scenes of ``views`` views each (seeds ``seed .. seed +
+    scenes - 1``); returns the index path. ``kind="mixed"`` cycles indoor / object / outdoor;
+    ``vary_difficulty`` draws each scene's difficulty from its seed
+    (:func:`~mono3r.data.synthetic.random_difficulty`) instead of the default mix."""
+    from .synthetic import random_difficulty
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     kinds = ["indoor", "object", "outdoor"] if kind == "mixed" else [kind]
@@ -65,7 +77,8 @@ def write_dataset(
     for s in tqdm(range(scenes), desc="synthesise scenes", disable=not progress, unit="scene"):
         k = kinds[s % len(kinds)]
         name = f"scene_{s:06d}"
-        vs = render_scene(k, n_views=views, size=size, seed=seed + s)
+        diff = random_difficulty(seed + s) if vary_difficulty else None
+        vs = render_scene(k, n_views=views, size=size, seed=seed + s, difficulty=diff)
         write_scene(vs, out / name)
         index["scenes"].append({"name": name, "kind": k, "seed": seed + s, "views": views})
     return atomic_write(out / "index.json", lambda tmp: Path(tmp).write_text(json.dumps(index, indent=2)))
@@ -95,7 +108,12 @@ def overlap(a: dict, b: dict, stride: int = 8) -> float:
     ok = a["valid"][::stride, ::stride]
     if not ok.any():
         return 0.0
-    world = depth_to_world(a["depth"], a["K"], a["cam2world"])[::stride, ::stride][ok]
+    # Unproject only the sampled pixels: the strided grid is a camera with K scaled by 1/stride
+    # (its pixel j+0.5 is the original pixel stride*j + 0.5).
+    Ks = a["K"].copy()
+    Ks[:2, :2] /= stride
+    Ks[:2, 2] = (Ks[:2, 2] - 0.5) / stride + 0.5
+    world = depth_to_world(a["depth"][::stride, ::stride], Ks, a["cam2world"])[ok]
     w2c = np.linalg.inv(b["cam2world"])
     pb = world @ w2c[:3, :3].T + w2c[:3, 3]
     z = pb[:, 2]
@@ -176,6 +194,12 @@ class ViewPairDataset(torch.utils.data.Dataset):
     ):
         self.pairs, self._load, self.name = list(pairs), load, name
         self.resolution, self.scale_range, self.jitter, self.seed = tuple(resolution), scale_range, jitter, seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Crops, scales and colour jitter are drawn from ``(seed, epoch, index)``: new each epoch,
+        the same on a resumed run."""
+        self.epoch = int(epoch)
 
     def __len__(self) -> int:
         return len(self.pairs)
@@ -199,7 +223,7 @@ class ViewPairDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, idx: int):
         a, b = self.pairs[idx]
-        rng = np.random.default_rng((self.seed, idx))
+        rng = np.random.default_rng((self.seed, self.epoch, idx))
         return self._view(a, rng), self._view(b, rng)
 
 
@@ -246,3 +270,50 @@ def dust3r_dataset(name: str, root, resolution=(224, 224), **kwargs) -> ViewPair
     layout_kw = {k: kwargs.pop(k) for k in list(kwargs) if k in ("split", "mask_bg", "final")}
     layout = LAYOUTS[name](root, **layout_kw)
     return ViewPairDataset(layout.pairs, layout.load, resolution, name=name, **kwargs)
+
+
+class DatasetMix(torch.utils.data.Dataset):
+    """Several pair datasets sampled with weights, as DUSt3R mixes its training sets.
+
+    Each epoch draws ``round(epoch_size * w_i / sum(w))`` items of dataset ``i`` (without
+    replacement while it has enough, cycling through fresh permutations otherwise), shuffled
+    together; :meth:`epoch_order` gives that order for an epoch, a pure function of the seed.
+    Indices are global: dataset ``i``'s item ``j`` is ``offset_i + j``.
+    """
+
+    def __init__(self, datasets: list, weights: list[float] | None = None, epoch_size: int | None = None, seed=0):
+        if not datasets:
+            raise ValueError("DatasetMix needs at least one dataset")
+        weights = [1.0] * len(datasets) if weights is None else [float(w) for w in weights]
+        if len(weights) != len(datasets) or any(not np.isfinite(w) or w <= 0 for w in weights):
+            raise ValueError(f"dataset weights {weights}: expected one positive finite weight per dataset")
+        for d in datasets:
+            if len(d) == 0:
+                raise ValueError(f"dataset {getattr(d, 'name', d)!r} has no pairs")
+        self.datasets, self.weights, self.seed = list(datasets), weights, seed
+        self.offsets = np.cumsum([0] + [len(d) for d in datasets])
+        self.epoch_size = int(epoch_size or self.offsets[-1])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def set_epoch(self, epoch: int) -> None:
+        for d in self.datasets:
+            d.set_epoch(epoch)
+
+    def epoch_order(self, epoch: int) -> list[int]:
+        total = sum(self.weights)
+        order = []
+        for i, (d, w) in enumerate(zip(self.datasets, self.weights)):
+            n = int(round(self.epoch_size * w / total))
+            rng = np.random.default_rng((self.seed, epoch, i))
+            reps = -(-n // len(d))
+            idx = np.concatenate([rng.permutation(len(d)) for _ in range(max(reps, 1))])[:n]
+            order.append(idx + self.offsets[i])
+        order = np.concatenate(order)
+        return np.random.default_rng((self.seed, epoch, len(self.datasets))).permutation(order).tolist()
+
+    def __getitem__(self, idx: int):
+        i = int(np.searchsorted(self.offsets, idx, side="right")) - 1
+        return self.datasets[i][idx - int(self.offsets[i])]
+

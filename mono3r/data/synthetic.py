@@ -77,6 +77,30 @@ class Difficulty:
         }
 
 
+# Texture mixes a training set cycles through, so that every surface class is common somewhere.
+TEXTURE_MIXES = {
+    "balanced": {"rich": 0.5, "weak": 0.2, "none": 0.15, "repetitive": 0.15},
+    "textureless": {"rich": 0.2, "weak": 0.2, "none": 0.6},
+    "repetitive": {"rich": 0.2, "weak": 0.1, "none": 0.1, "repetitive": 0.6},
+    "rich": {"rich": 0.8, "weak": 0.1, "none": 0.05, "repetitive": 0.05},
+}
+
+
+def random_difficulty(seed: int) -> Difficulty:
+    """A difficulty drawn from ``seed`` alone (texture mix, thin structures, lighting, specular).
+
+    Separate from the scene's own random stream, so a scene's geometry for a seed does not
+    depend on whether its difficulty was drawn."""
+    rng = np.random.default_rng((seed, 0xD1FF))
+    mix = list(TEXTURE_MIXES)[int(rng.choice(4, p=[0.4, 0.2, 0.2, 0.2]))]
+    return Difficulty(
+        texture_mix=dict(TEXTURE_MIXES[mix]),
+        thin_structures=int(rng.integers(0, 5)),
+        lighting=str(rng.choice(list(LIGHTING), p=[0.6, 0.2, 0.2])),
+        specular=bool(rng.random() < 0.2),
+    )
+
+
 class SceneGeometry:
     """Triangle soup + per-triangle material index; ``cast`` renders any camera."""
 

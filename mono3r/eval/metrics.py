@@ -86,6 +86,33 @@ def pose_metrics(
     return out
 
 
+def camera_errors(pred_c2w, gt_c2w) -> dict:
+    """Per-camera errors after the best global alignment of the predicted cameras to the truth.
+
+    Rotation: the predicted frame is rotated by the rotation closest to ``mean_i R_gt_i R_pred_i^T``
+    (projected onto SO(3)); ``rot_deg[i]`` is camera i's remaining angle. Position: camera centres
+    mapped by the Umeyama Sim(3) of predicted onto true centres; ``centre_err[i]`` is camera i's
+    distance to the truth divided by the true centres' RMS spread about their mean (so 0.05 = 5 %
+    of the trajectory's size). Inputs ``(N, 4, 4)`` camera-to-world, ``N >= 2``.
+    """
+    pred = np.asarray(pred_c2w, dtype=np.float64)
+    gt = np.asarray(gt_c2w, dtype=np.float64)
+    if pred.shape != gt.shape or pred.ndim != 3 or pred.shape[1:] != (4, 4) or len(pred) < 2:
+        raise ValueError(f"expected matching (N>=2, 4, 4) camera-to-world arrays, got {pred.shape}, {gt.shape}")
+    m = sum(g[:3, :3] @ p[:3, :3].T for p, g in zip(pred, gt))
+    u, _, vt = np.linalg.svd(m)
+    align = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    rot = []
+    for p, g in zip(pred, gt):
+        d = g[:3, :3].T @ align @ p[:3, :3]
+        rot.append(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1))))
+    s, R, t = align_sim3(pred[:, :3, 3], gt[:, :3, 3])
+    centres = (s * (R @ pred[:, :3, 3].T)).T + t
+    spread = np.sqrt(((gt[:, :3, 3] - gt[:, :3, 3].mean(0)) ** 2).sum(1).mean())
+    err = np.linalg.norm(centres - gt[:, :3, 3], axis=1) / max(spread, 1e-12)
+    return {"rot_deg": np.array(rot), "centre_err": err}
+
+
 # ----------------------------------------------------------------------------- point clouds
 def nearest_distances(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Distance from every ``src`` point to its nearest ``dst`` point (KD-tree)."""

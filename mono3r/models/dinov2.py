@@ -43,6 +43,8 @@ _BASE = {
     "dinov2_vitl14": DinoConfig(1024, 24, 16),
     # The 96-wide, 5-block backbone of the tiny parity checkpoints in ../shared/parity/moge.
     "dinov2_vitt14_parity": DinoConfig(96, 5, 4),
+    # Mono3R-mini's monocular backbone (trained from scratch here, mono3r.train).
+    "dinov2_vitmini14": DinoConfig(192, 6, 3),
 }
 BACKBONES = {**_BASE, **{f"{k}_reg": _reg(v) for k, v in _BASE.items() if "parity" not in k}}
 
@@ -87,10 +89,40 @@ class DINOv2(nn.Module):
         self.norm = layer_norm(d)
 
     @classmethod
-    def from_name(cls, name: str) -> DINOv2:
-        if name not in BACKBONES:
-            raise ValueError(f"unknown DINOv2 backbone {name!r}; known: {sorted(BACKBONES)}")
-        return cls(BACKBONES[name])
+    def from_name(cls, name: str, dims: dict | None = None) -> DINOv2:
+        """A backbone of the table, or of any size: ``dims`` gives ``embed_dim``, ``depth``,
+        ``num_heads`` (and optionally ``num_register_tokens``, ``mlp_ratio``) for a name the table
+        does not list, or overrides a listed one (a MoGe ``model_config`` may carry them as
+        ``encoder_dims``)."""
+        if dims is None:
+            if name not in BACKBONES:
+                raise ValueError(
+                    f"unknown DINOv2 backbone {name!r}; known: {sorted(BACKBONES)} "
+                    "(another size loads with explicit encoder_dims: embed_dim, depth, num_heads)"
+                )
+            return cls(BACKBONES[name])
+        allowed = {"embed_dim", "depth", "num_heads", "num_register_tokens", "mlp_ratio"}
+        if not isinstance(dims, dict) or not {"embed_dim", "depth", "num_heads"} <= set(dims) <= allowed:
+            raise ValueError(f"encoder_dims {dims!r}: expected a dict with keys from {sorted(allowed)}")
+        for k in ("embed_dim", "depth", "num_heads", "num_register_tokens"):
+            v = dims.get(k, 0)
+            if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v <= 16384:
+                raise ValueError(f"encoder_dims[{k!r}] = {v!r}: expected an integer in [0, 16384]")
+        if dims["embed_dim"] % max(dims["num_heads"], 1) or dims["num_heads"] < 1 or dims["depth"] < 1:
+            raise ValueError(f"encoder_dims {dims!r}: need depth >= 1, num_heads >= 1 dividing embed_dim")
+        reg = dims.get("num_register_tokens", 0)
+        base = BACKBONES.get(name) or DinoConfig(1, 1, 1)
+        return cls(
+            DinoConfig(
+                dims["embed_dim"],
+                dims["depth"],
+                dims["num_heads"],
+                mlp_ratio=float(dims.get("mlp_ratio", 4.0)),
+                num_register_tokens=reg,
+                interpolate_antialias=base.interpolate_antialias if name in BACKBONES else bool(reg),
+                interpolate_offset=base.interpolate_offset if name in BACKBONES else (0.0 if reg else 0.1),
+            )
+        )
 
     def position_embedding(self, rows: int, cols: int) -> torch.Tensor:
         """``(1, 1 + rows*cols, D)`` position table for a ``rows x cols`` token grid."""

@@ -151,17 +151,21 @@ class Mono3R(nn.Module):
 
     def set_trainable(self, decoder_blocks: int = TRAINED_DECODER_BLOCKS) -> list[nn.Parameter]:
         """The paper's recipe: freeze everything but the last ``decoder_blocks`` decoder blocks
-        of each view, the two heads and the refiner. Returns the trainable parameters."""
+        of each view (0: none), the two heads and the refiner. Returns the trainable parameters."""
         self.requires_grad_(False)
         p = self.pairwise
+        n = len(p.dec_blocks)
+        if not 0 <= decoder_blocks <= n:
+            raise ValueError(f"decoder_blocks={decoder_blocks}: expected 0..{n} (the decoder has {n} blocks)")
         trainable = [
-            *p.dec_blocks[-decoder_blocks:],
-            *p.dec_blocks2[-decoder_blocks:],
-            p.dec_norm,
+            *p.dec_blocks[n - decoder_blocks :],
+            *p.dec_blocks2[n - decoder_blocks :],
             p.downstream_head1,
             p.downstream_head2,
             self.refiner,
         ]
+        if decoder_blocks:
+            trainable.append(p.dec_norm)  # normalises the last block's output: trained with it
         for mod in trainable:
             mod.requires_grad_(True)
         for head in (p.downstream_head1, p.downstream_head2):

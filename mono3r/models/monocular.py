@@ -263,6 +263,7 @@ class MoGeV1(MonocularBase):
         last_conv_channels: int = 32,
         last_conv_size: int = 1,
         mask_threshold: float = 0.5,
+        encoder_dims: dict | None = None,
     ):
         super().__init__()
         self.config = dict(locals())
@@ -272,7 +273,7 @@ class MoGeV1(MonocularBase):
         self.remap_output = remap_output
         self.num_tokens_range = tuple(num_tokens_range)
         self.mask_threshold = mask_threshold
-        self.backbone = DINOv2.from_name(encoder)
+        self.backbone = DINOv2.from_name(encoder, encoder_dims)
         n = intermediate_layers if isinstance(intermediate_layers, int) else len(intermediate_layers)
         self.head = HeadV1(
             n,
@@ -380,10 +381,10 @@ class ConvStack(nn.Module):
 
 
 class EncoderV2(nn.Module):
-    def __init__(self, backbone: str, intermediate_layers, dim_out: int):
+    def __init__(self, backbone: str, intermediate_layers, dim_out: int, backbone_dims: dict | None = None):
         super().__init__()
         self.intermediate_layers = intermediate_layers
-        self.backbone = DINOv2.from_name(backbone)
+        self.backbone = DINOv2.from_name(backbone, backbone_dims)
         n = intermediate_layers if isinstance(intermediate_layers, int) else len(intermediate_layers)
         self.output_projections = nn.ModuleList([nn.Conv2d(self.backbone.cfg.embed_dim, dim_out, 1) for _ in range(n)])
         self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1))

@@ -129,6 +129,12 @@ class Refiner(nn.Module):
         nn.init.zeros_(self.delta_head[-1].weight)
         nn.init.zeros_(self.delta_head[-1].bias)
 
+    def is_identity(self) -> bool:
+        """True while the residual head's last conv is all zero: the refiner returns ``P^0``
+        unchanged (as built, before training)."""
+        last = self.delta_head[-1]
+        return not bool(last.weight.detach().any()) and not bool(last.bias.detach().any())
+
     @staticmethod
     def pair_scale(pts1, pts2, valid1=None, valid2=None) -> torch.Tensor:
         """``(B,)`` mean distance to the origin of the valid points of both views (>= 1e-8)."""

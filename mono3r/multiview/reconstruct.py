@@ -8,10 +8,12 @@ import warnings
 import numpy as np
 import torch
 
+from ..checkpoints.registry import DEFAULT_MODEL
 from ..io.images import View, load_images
 from ..io.scene import Scene
 from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
 from ..models.cpu_inference import WINOGRAD_MIN_CHANNELS, optimize_for_cpu_inference_
+from ..models.layers.precision import cpu_has_native
 from .align import global_align
 from .inference import StagedModel, pair_bytes, run_pairs
 from .pairs import make_pairs, max_images_for
@@ -28,6 +30,20 @@ def load_model(checkpoint, mono=None) -> PairwiseNet | Mono3R:
     return load_pairwise(checkpoint)
 
 
+def trained_size(checkpoint) -> int:
+    """The image size (long side, pixels) a checkpoint was trained at: from our format's header;
+    512 for the official formats (whose 224 models say so in their names, not their headers)."""
+    from ..checkpoints.dust3r import detect_format
+    from ..checkpoints.state_dict import read_ours
+
+    if detect_format(checkpoint) != "ours":
+        return 512
+    kind, config, _ = read_ours(checkpoint, prefix="\0")
+    cfg = config.get("pairwise", config) if kind == "mono3r" else config
+    img = cfg.get("img_size", 512) if isinstance(cfg, dict) else 512
+    return int(max(img) if isinstance(img, (list, tuple)) else img)
+
+
 def _is_mono3r_file(checkpoint, mono=None) -> bool:
     """True for our Mono3R format (from the header); such a file brings its own monocular
     branch, so a separate ``mono`` checkpoint is an error."""
@@ -40,14 +56,11 @@ def _is_mono3r_file(checkpoint, mono=None) -> bool:
     return own
 
 
-def cpu_has_native(dtype: torch.dtype) -> bool:
-    """Whether this CPU computes ``dtype`` matmuls natively (bf16: AMX or AVX512-BF16; fp16:
-    AMX-FP16), which is what makes half precision faster than fp32 on CPU."""
-    probes = {
-        torch.bfloat16: ("_is_amx_tile_supported", "_is_avx512_bf16_supported"),
-        torch.float16: ("_is_amx_fp16_supported",),
-    }
-    return any(getattr(torch.cpu, name, lambda: False)() for name in probes.get(dtype, ()))
+UNTRAINED_REFINER_MESSAGE = (
+    "--mono with a DUSt3R checkpoint builds an untrained refiner, which is the identity: the result equals "
+    "the pairwise network alone (no monocular guidance) and takes longer. Use a trained Mono3R checkpoint "
+    "(e.g. the shipped mono3r-mini) for mono-guided refinement."
+)
 
 
 def _slow_half_message(half: torch.dtype) -> str:
@@ -134,7 +147,7 @@ def reconstruct(
     mono=None,
     model: PairwiseNet | Mono3R | None = None,
     graph: str = "complete",
-    size: int = 512,
+    size: int | None = None,
     iters: int = 14,
     min_conf: float = 3.0,
     device: str = "cpu",
@@ -168,7 +181,9 @@ def reconstruct(
 
     if model is None:
         if checkpoint is None:
-            raise ValueError("reconstruct needs a checkpoint (or a model)")
+            checkpoint = DEFAULT_MODEL
+        if size is None:
+            size = trained_size(checkpoint)
         # Our own copy, loaded one branch at a time (see StagedModel). Half precision casts the
         # transformer weights once (heads stay float32 unless half_heads) instead of autocast,
         # which re-casts every weight on every call.
@@ -177,11 +192,23 @@ def reconstruct(
         if cpu and half is not None and not cpu_has_native(half):
             warnings.warn(_slow_half_message(half), stacklevel=2)
         model = staged_model(checkpoint, mono, half, half_heads, cpu=cpu, check_pairwise=check_size)
-        model_name = "Mono3R" if model.load_monocular is not None else "PairwiseNet"
+        if model.load_monocular is None:
+            model_name = f"pairwise only ({checkpoint})"
+        elif mono is not None:
+            # A DUSt3R checkpoint + MoGe: the refiner is built fresh, i.e. the identity.
+            model_name = f"pairwise only ({checkpoint}) with an untrained (identity) refiner"
+            warnings.warn(UNTRAINED_REFINER_MESSAGE, stacklevel=2)
+        else:
+            model_name = f"Mono3R ({checkpoint})"
         dtype = None
     else:
-        check_size(model.pairwise if isinstance(model, Mono3R) else model)
-        model_name = type(model).__name__
+        net = model.pairwise if isinstance(model, Mono3R) else model
+        size = size or max(net.cfg.img_size)
+        check_size(net)
+        if isinstance(model, Mono3R) and model.refiner.is_identity():
+            model_name = "pairwise only (Mono3R with an untrained, identity refiner)"
+        else:
+            model_name = "Mono3R" if isinstance(model, Mono3R) else "pairwise only"
     timings["load model"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     views = load_images(inputs, size=size)

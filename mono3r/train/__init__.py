@@ -1,6 +1,21 @@
-"""Training: the paper's losses and the training loop."""
+"""Training: the paper's losses, the three Mono3R-mini stages and the training loop."""
 
 from .loop import TrainConfig, train
-from .losses import LossOutput, mono3r_loss, pair_loss, refine_loss
+from .losses import LossOutput, moge_loss, mono3r_loss, pair_loss, refine_loss
+from .stages import MINI_MONOCULAR, MINI_PAIRWISE, Mono3RTask, MonocularTask, PairwiseTask, StageSpec
 
-__all__ = ["LossOutput", "TrainConfig", "mono3r_loss", "pair_loss", "refine_loss", "train"]
+__all__ = [
+    "LossOutput",
+    "MINI_MONOCULAR",
+    "MINI_PAIRWISE",
+    "MonocularTask",
+    "Mono3RTask",
+    "PairwiseTask",
+    "StageSpec",
+    "TrainConfig",
+    "moge_loss",
+    "mono3r_loss",
+    "pair_loss",
+    "refine_loss",
+    "train",
+]

@@ -1,15 +1,25 @@
-"""Training Mono3R as the paper does: MoGe frozen; the last two decoder blocks of each view,
-both heads and the refiner trained with ``L_pair + L_refine``.
+"""The training loop shared by every stage (:mod:`mono3r.train.stages`).
 
-Runs in one process, or under ``torchrun --nproc_per_node K`` (DistributedDataParallel; gloo
-on CPU, nccl on CUDA; each rank reads a disjoint shard of the pairs). Checkpoints are our
-safetensors format (``model.save``) plus a tensors-only optimizer state, both written
-atomically; ``resume`` continues from the latest.
+- AdamW with two parameter groups (no weight decay on norms, biases, tokens); linear warmup
+  then cosine decay to ``min_lr_ratio * lr``, a pure function of the step (nothing to save).
+- bf16 autocast where it is native (CUDA, or a CPU with AMX / AVX512-BF16), float32 otherwise.
+- Data order: epoch ``e`` visits ``DatasetMix.epoch_order(e)`` (weights over datasets, fresh
+  crops each epoch), split over ranks; a resumed run skips the batches it had done.
+- One process, or ``torchrun --nproc_per_node K``: DistributedDataParallel, gloo on CPU, nccl
+  on CUDA with ``cuda:LOCAL_RANK``.
+- ``OUT/state.safetensors``: model + optimizer + position + RNG as one atomic file
+  (:mod:`mono3r.train.state`), every ``save_every`` steps, at the end and when
+  ``time_budget_s`` runs out. ``OUT/log.jsonl``: one record per ``log_every`` steps
+  (truncated to the saved step on resume); ``OUT/curves.png``: the loss curves.
+  ``OUT/model.safetensors``: the stage's model in our checkpoint format, at every save.
+Resuming continues exactly: same weights, optimizer moments, data order and RNG as a run that
+was never interrupted (on CPU; see ``tests/test_train.py``).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -19,8 +29,10 @@ import torch
 from tqdm.auto import tqdm
 
 from ..checkpoints.state_dict import atomic_write
-from ..models import Mono3R
-from .losses import mono3r_loss
+from ..models.layers.precision import cpu_has_native
+from .plot import plot_curves
+from .stages import Task, param_groups
+from .state import Position, load_train_state, save_train_state
 
 
 @dataclass
@@ -28,14 +40,55 @@ class TrainConfig:
     out: str
     steps: int = 1000
     batch_size: int = 4
-    lr: float = 1e-4
+    lr: float = 3e-4
+    min_lr_ratio: float = 0.05
+    warmup: int = 100
     weight_decay: float = 0.05
-    decoder_blocks: int = 2
+    grad_clip: float = 1.0
     log_every: int = 10
-    save_every: int = 500
+    save_every: int = 200
+    time_budget_s: float | None = None
     num_workers: int = 0
     seed: int = 0
     device: str = "cpu"
+    precision: str = "auto"  # auto | fp32 | bf16
+
+
+def lr_factor(step: int, cfg: TrainConfig) -> float:
+    """Multiplier of the base learning rate for optimizer step ``step`` (0-based)."""
+    if step < cfg.warmup:
+        return (step + 1) / cfg.warmup
+    progress = min(1.0, (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup))
+    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def resolve_device(name: str) -> torch.device:
+    """``cpu``, ``cuda`` (``cuda:LOCAL_RANK`` under torchrun) or ``cuda:N``; a clear error when
+    CUDA is not there."""
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {name}: this torch build sees no CUDA device")
+        if name == "cuda":
+            name = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+        dev = torch.device(name)
+        torch.cuda.set_device(dev)
+        return dev
+    if name != "cpu":
+        raise ValueError(f"--device {name!r}: expected cpu, cuda or cuda:N")
+    return torch.device("cpu")
+
+
+def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
+    if precision == "fp32":
+        return None
+    if precision not in ("auto", "bf16"):
+        raise ValueError(f"precision {precision!r}: expected auto, fp32 or bf16")
+    native = device.type == "cuda" or cpu_has_native(torch.bfloat16)
+    return torch.bfloat16 if (precision == "bf16" or native) else None
+
+
+def _dist_info() -> tuple[int, int]:
+    return int(os.environ.get("WORLD_SIZE", "1")), int(os.environ.get("RANK", "0"))
 
 
 def collate_views(batch):
@@ -51,101 +104,117 @@ def collate_views(batch):
     return out
 
 
-def gt_in_view1_frame(view1: dict, view2: dict) -> tuple[torch.Tensor, torch.Tensor]:
-    """Both views' world points expressed in view 1's camera frame ``(B, H, W, 3)``."""
-    w2c = torch.linalg.inv(view1["camera_pose"].double())
-    out = []
-    for v in (view1, view2):
-        p = v["pts3d"].double()
-        out.append((p @ w2c[:, None, :3, :3].transpose(-1, -2) + w2c[:, None, None, :3, 3]).float())
-    return out[0], out[1]
+def _read_log(path: Path, upto: int) -> list[dict]:
+    if not path.is_file():
+        return []
+    recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [r for r in recs if r["step"] <= upto]
 
 
-def _dist_info():
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    return world, rank
+def train(task: Task, dataset, cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
+    """Train ``task.model`` on ``dataset`` (a :class:`~mono3r.data.DatasetMix`); returns
+    ``{"history": [...], "steps": n, "stopped": "done" | "time budget", "pairs_per_s": x}``."""
+    from ..data import DatasetMix
 
-
-def train(model: Mono3R, dataset, cfg: TrainConfig, resume: bool = True, progress: bool = True) -> dict:
-    """Train ``model`` on ``dataset`` (yields ``(view1, view2)``); returns the loss history."""
+    if not isinstance(dataset, DatasetMix):
+        dataset = DatasetMix([dataset], seed=cfg.seed)
     world, rank = _dist_info()
-    device = torch.device(cfg.device)
+    device = resolve_device(cfg.device)
     if world > 1 and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    torch.manual_seed(cfg.seed + rank)
+    torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
-    model = model.to(device)
-    params = model.set_trainable(cfg.decoder_blocks)
+    model = task.model.to(device)
+    groups = param_groups(model, cfg.weight_decay)
+    if not any(g["params"] for g in groups):
+        raise ValueError("nothing to train: every parameter is frozen")
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95))
+    arch = {"stage": task.spec.to_dict(), "batch_size": cfg.batch_size, "world_size": world, "seed": cfg.seed}
+    state_path, log_path = out / "state.safetensors", out / "log.jsonl"
+    pos = Position()
+    if resume and state_path.is_file():
+        pos = load_train_state(state_path, model, opt, arch)
+        model.to(device)
+    history = _read_log(log_path, pos.step) if rank == 0 else []
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write(log_path, lambda t: Path(t).write_text("".join(json.dumps(r) + "\n" for r in history)))
+    task.net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
     model.train()
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    step, history = 0, []
-    state_path = out / "train_state.pt"
-    if resume and state_path.is_file() and (out / "last.safetensors").is_file():
-        from ..checkpoints.mono3r import load_mono3r
-
-        model.load_state_dict(load_mono3r(out / "last.safetensors").state_dict())
-        state = torch.load(state_path, weights_only=True)
-        opt.load_state_dict(state["optimizer"])
-        step, history = int(state["step"]), json.loads((out / "history.json").read_text())
-    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
-    sampler = (
-        torch.utils.data.DistributedSampler(dataset, world, rank, seed=cfg.seed)
-        if world > 1
-        else torch.utils.data.RandomSampler(dataset, generator=torch.Generator().manual_seed(cfg.seed))
-    )
-    loader = torch.utils.data.DataLoader(
-        dataset,
-        batch_size=cfg.batch_size,
-        sampler=sampler,
-        drop_last=True,
-        num_workers=cfg.num_workers,
-        collate_fn=collate_views,
-    )
-    if len(loader) == 0:
-        raise ValueError(f"dataset of {len(dataset)} pairs is smaller than one batch of {cfg.batch_size} per rank")
-    bar = tqdm(total=cfg.steps, initial=step, desc="train", disable=not progress or rank != 0, unit="step")
-    t0 = time.perf_counter()
-    epoch = 0
-    while step < cfg.steps:
-        if world > 1:
-            sampler.set_epoch(epoch)
-        for v1, v2 in loader:
-            if step >= cfg.steps:
-                break
-            gt1, gt2 = gt_in_view1_frame(v1, v2)
-            outp = net(v1["img"].to(device), v2["img"].to(device))
-            loss = mono3r_loss(
-                outp, gt1.to(device), gt2.to(device), v1["valid_mask"].to(device), v2["valid_mask"].to(device)
+    amp = autocast_dtype(cfg.precision, device)
+    per_rank = cfg.batch_size
+    if dataset.epoch_size // world < per_rank:
+        raise ValueError(f"an epoch of {dataset.epoch_size} pairs is smaller than one batch of {per_rank} per rank")
+    bar = tqdm(total=cfg.steps, initial=pos.step, desc=f"train {task.kind()}", disable=not progress or rank != 0)
+    t0, pairs_done, stopped = time.perf_counter(), 0, "done"
+    last_save = pos.step
+    log_file = open(log_path, "a") if rank == 0 else None
+    try:
+        while pos.step < cfg.steps and stopped == "done":
+            order = dataset.epoch_order(pos.epoch)[rank::world]
+            batches = [order[i : i + per_rank] for i in range(0, len(order) - per_rank + 1, per_rank)]
+            dataset.set_epoch(pos.epoch)
+            loader = torch.utils.data.DataLoader(
+                dataset,
+                batch_sampler=batches[pos.batch :],
+                num_workers=cfg.num_workers,
+                collate_fn=collate_views,
             )
-            opt.zero_grad(set_to_none=True)
-            loss.total.backward()
-            opt.step()
-            step += 1
-            bar.update(1)
-            rec = {
-                "step": step,
-                "loss": loss.total.item(),
-                "pair": loss.pair.item(),
-                "refine": float(loss.refine.detach()),
-                "time": time.perf_counter() - t0,
-            }
-            history.append(rec)
-            if rank == 0 and step % cfg.log_every == 0:
-                bar.set_postfix(loss=f"{rec['loss']:.4f}")
-            if rank == 0 and (step % cfg.save_every == 0 or step == cfg.steps):
-                save_state(model, opt, step, history, out, cfg)
-        epoch += 1
-    bar.close()
+            for v1, v2 in loader:
+                lr = cfg.lr * lr_factor(pos.step, cfg)
+                for g in opt.param_groups:
+                    g["lr"] = lr
+                with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
+                    loss, parts = task.loss(v1, v2, device)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                gnorm = torch.nn.utils.clip_grad_norm_([p for g in groups for p in g["params"]], cfg.grad_clip)
+                opt.step()
+                pos.step += 1
+                pos.batch += 1
+                pairs_done += per_rank * world
+                bar.update(1)
+                if rank == 0 and (pos.step % cfg.log_every == 0 or pos.step == cfg.steps):
+                    rec = {
+                        "step": pos.step,
+                        "loss": loss.item(),
+                        **parts,
+                        "lr": lr,
+                        "grad_norm": float(gnorm),
+                        "epoch": pos.epoch,
+                        "time_s": round(time.perf_counter() - t0, 2),
+                    }
+                    history.append(rec)
+                    log_file.write(json.dumps(rec) + "\n")
+                    log_file.flush()
+                    bar.set_postfix(loss=f"{rec['loss']:.4f}")
+                over_budget = cfg.time_budget_s is not None and time.perf_counter() - t0 > cfg.time_budget_s
+                if over_budget:
+                    stopped = "time budget"
+                if pos.step % cfg.save_every == 0 or pos.step == cfg.steps or over_budget:
+                    _save(task, opt, pos, arch, out, history, rank)
+                    last_save = pos.step
+                if pos.step >= cfg.steps or over_budget:
+                    break
+            else:
+                pos.epoch, pos.batch = pos.epoch + 1, 0
+    finally:
+        bar.close()
+        if log_file:
+            log_file.close()
+    if last_save != pos.step:
+        _save(task, opt, pos, arch, out, history, rank)
     if world > 1:
         torch.distributed.barrier()
-    return {"history": history, "steps": step}
+    dt = time.perf_counter() - t0
+    return {"history": history, "steps": pos.step, "stopped": stopped, "pairs_per_s": pairs_done / max(dt, 1e-9)}
 
 
-def save_state(model: Mono3R, opt, step: int, history: list, out: Path, cfg: TrainConfig) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    model.save(out / "last.safetensors")
-    state = {"step": torch.tensor(step), "optimizer": opt.state_dict()}
-    atomic_write(out / "train_state.pt", lambda t: torch.save(state, t))
-    atomic_write(out / "history.json", lambda t: Path(t).write_text(json.dumps(history)))
-    atomic_write(out / "train_config.json", lambda t: Path(t).write_text(json.dumps(asdict(cfg), indent=2)))
+def _save(task: Task, opt, pos: Position, arch: dict, out: Path, history: list, rank: int) -> None:
+    if rank != 0:
+        return
+    save_train_state(out / "state.safetensors", task.model, opt, pos, arch)
+    task.export(out / "model.safetensors")
+    atomic_write(out / "run.json", lambda t: Path(t).write_text(json.dumps({"position": asdict(pos), **arch})))
+    if history:
+        plot_curves(history, out / "curves.png", title=f"{task.kind()} stage")

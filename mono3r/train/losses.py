@@ -73,3 +73,73 @@ def mono3r_loss(out, gt1, gt2, valid1, valid2, alpha: float = 0.2, gamma: float 
     lp = pair_loss(p1, p2, out.conf1, out.conf2, gt1, gt2, valid1, valid2, alpha)
     lr, terms = refine_loss(out.iterates[1:], gt1, gt2, valid1, valid2, gamma)
     return LossOutput(lp + lr, lp, lr, terms)
+
+
+# ---------------------------------------------------------------------- monocular (MoGe) objective
+@torch.no_grad()
+def fit_scale_zshift(
+    pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, rounds: int = 3, keep: float = 0.9
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scale ``s (B,)`` and z-shift ``t (B,)`` minimising ``sum |s p + t e_z - q|² / z_q``, fitted on
+    the ``keep`` fraction of valid pixels nearest the current fit, ``rounds`` times from a
+    median start (a truncated, outlier-robust fit in the spirit of MoGe's ROE solver).
+
+    ``pred, gt (B, N, 3)`` camera-frame points, ``valid (B, N)`` bool. The fit is a constant of
+    the loss (no gradient through it), as in MoGe.
+    """
+    pred, gt = pred.double(), gt.double()
+    inv_z = 1 / gt[..., 2].clamp_min(1e-6)
+    # Robust start: x, y carry the scale alone (median ratio), z then gives the shift (median).
+    nan = torch.full_like(inv_z, float("nan"))
+    pxy, qxy = pred[..., :2], gt[..., :2]
+    ratio = (pxy * qxy).sum(-1) / (pxy * pxy).sum(-1).clamp_min(1e-12)
+    s = torch.where(valid, ratio, nan).nanmedian(1).values.nan_to_num(1.0)
+    t = torch.where(valid, gt[..., 2] - s[:, None] * pred[..., 2], nan).nanmedian(1).values.nan_to_num(0.0)
+    w = valid.double() * inv_z
+    for _ in range(rounds):
+        # Keep the `keep` fraction of valid pixels nearest the current fit, then refit.
+        shift = torch.stack([torch.zeros_like(t), torch.zeros_like(t), t], -1)[:, None]
+        res = (s[:, None, None] * pred + shift - gt).norm(dim=-1) * inv_z
+        res = torch.where(valid, res, torch.full_like(res, float("inf")))
+        n_keep = (valid.sum(1).double() * keep).clamp_min(1).long()
+        thresh = torch.sort(res, dim=1).values.gather(1, (n_keep - 1)[:, None])
+        w = torch.where(res <= thresh, valid.double() * inv_z, torch.zeros_like(w))
+        # Normal equations of the 2-unknown weighted least squares: x,y constrain s only; z both.
+        sw = w.sum(1).clamp_min(1e-12)
+        pz, qz = pred[..., 2], gt[..., 2]
+        a11 = (w * (pred * pred).sum(-1)).sum(1)
+        a12 = (w * pz).sum(1)
+        b1 = (w * (pred * gt).sum(-1)).sum(1)
+        b2 = (w * qz).sum(1)
+        det = (a11 * sw - a12 * a12).clamp_min(1e-18)
+        s = (b1 * sw - a12 * b2) / det
+        t = (a11 * b2 - a12 * b1) / det
+    return s.float(), t.float()
+
+
+@dataclass
+class MonoLossOutput:
+    total: torch.Tensor
+    points: torch.Tensor
+    mask: torch.Tensor
+
+
+def moge_loss(
+    points: torch.Tensor, mask: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, mask_weight: float = 1.0
+) -> MonoLossOutput:
+    """MoGe-v1's objective on affine-invariant points.
+
+    ``points (B, H, W, 3)`` predicted, ``mask (B, H, W)`` the raw mask output (valid where
+    > 0.5), ``gt (B, H, W, 3)`` camera-frame ground truth, ``valid (B, H, W)`` bool (False on
+    sky). Points: ``mean |s p + t e_z - q|_1 / z_q`` over valid pixels after the robust
+    scale/z-shift fit of :func:`fit_scale_zshift`. Mask: squared error of the raw mask against
+    ``valid`` (1 valid, 0 sky), over all pixels.
+    """
+    b = points.shape[0]
+    p, q, v = points.reshape(b, -1, 3).float(), gt.reshape(b, -1, 3).float(), valid.reshape(b, -1)
+    s, t = fit_scale_zshift(p, q, v)
+    aligned = s[:, None, None] * p + torch.stack([torch.zeros_like(t), torch.zeros_like(t), t], -1)[:, None]
+    err = (aligned - q).abs().sum(-1) / q[..., 2].clamp_min(1e-6)
+    lp = _masked_mean(err, v.to(err.dtype))
+    lm = (mask.float() - valid.float()).square().mean()
+    return MonoLossOutput(lp + mask_weight * lm, lp, lm)

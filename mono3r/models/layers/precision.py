@@ -22,3 +22,13 @@ def half_precision_matmuls_(module: nn.Module, dtype: torch.dtype) -> nn.Module:
         if isinstance(m, (nn.Linear, nn.Conv2d, nn.ConvTranspose2d)):
             m.to(dtype)
     return module
+
+
+def cpu_has_native(dtype: torch.dtype) -> bool:
+    """Whether this CPU computes ``dtype`` matmuls natively (bf16: AMX or AVX512-BF16; fp16:
+    AMX-FP16), which is what makes half precision faster than fp32 on CPU."""
+    probes = {
+        torch.bfloat16: ("_is_amx_tile_supported", "_is_avx512_bf16_supported"),
+        torch.float16: ("_is_amx_fp16_supported",),
+    }
+    return any(getattr(torch.cpu, name, lambda: False)() for name in probes.get(dtype, ()))

@@ -1,0 +1,108 @@
+"""Held-out synthetic checks of the models we train (Mono3R-mini and its parts).
+
+Scenes come from the ``eval`` seed range (:mod:`mono3r.data.splits`), never trained on, with
+each scene's difficulty drawn from its seed as in training. Metrics:
+- monocular: depth AbsRel after a per-image least-squares scale and shift of the predicted
+  depth, and IoU of the predicted invalid region with the true sky;
+- pairwise: per-pair depth AbsRel of view 1 (``pts1`` z) after per-view median scaling;
+- multi-view: RRA/RTA@τ and mAA@30 of the cameras after global alignment, complete graph.
+Depth maps are ``(H, W)``; ``valid`` is the ground truth's (False on sky).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from ..data.splits import EVAL
+from ..data.synthetic import SyntheticView, random_difficulty, render_scene
+from ..multiview import global_align, make_pairs, run_pairs
+from .metrics import pose_metrics
+
+KINDS = ("indoor", "object", "outdoor")
+
+
+def heldout_scenes(n: int, n_views: int, first_seed: int = EVAL.start, kinds=KINDS, size=(224, 224)):
+    """``n`` scenes of ``n_views`` views, seeds ``first_seed ..`` (all in the eval range), kinds cycled."""
+    seeds = range(first_seed, first_seed + n)
+    if n and (seeds[0] not in EVAL or seeds[-1] not in EVAL):
+        raise ValueError(f"seeds {seeds[0]}..{seeds[-1]} leave the eval range [{EVAL.start}, {EVAL.stop})")
+    return [
+        render_scene(kinds[k % len(kinds)], n_views=n_views, size=size, seed=s, difficulty=random_difficulty(s))
+        for k, s in enumerate(seeds)
+    ]
+
+
+def median_scaled_absrel(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
+    """AbsRel ``mean |s d - d*| / d*`` with ``s = median(d*) / median(d)`` over valid pixels."""
+    p, g = pred[valid].astype(np.float64), gt[valid].astype(np.float64)
+    s = np.median(g) / max(np.median(p), 1e-12)
+    return float(np.mean(np.abs(s * p - g) / g))
+
+
+def scale_shift_absrel(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
+    """AbsRel after the least-squares ``a d + b`` fit of the prediction to the truth."""
+    p, g = pred[valid].astype(np.float64), gt[valid].astype(np.float64)
+    A = np.stack([p, np.ones_like(p)], 1)
+    (a, b), *_ = np.linalg.lstsq(A, g, rcond=None)
+    return float(np.mean(np.abs(a * p + b - g) / g))
+
+
+def sky_iou(pred_invalid: np.ndarray, gt_invalid: np.ndarray) -> float:
+    """IoU of the predicted and true invalid (sky) regions; 1.0 when both are empty."""
+    union = np.logical_or(pred_invalid, gt_invalid).sum()
+    return 1.0 if union == 0 else float(np.logical_and(pred_invalid, gt_invalid).sum() / union)
+
+
+@torch.no_grad()
+def evaluate_monocular(model, scenes: list[list[SyntheticView]]) -> dict:
+    """MoGe-architecture ``model`` on every view: mean AbsRel (scale+shift) and sky IoU (over
+    views that have sky in the truth or the prediction)."""
+    absrel, ious = [], []
+    for views in scenes:
+        img = torch.stack([torch.from_numpy(v.image).permute(2, 0, 1).float() / 255 for v in views])
+        h, w = img.shape[-2:]
+        out = model(img, math.ceil(h * w / 196))
+        for k, v in enumerate(views):
+            depth = out.points[k, ..., 2].numpy()
+            absrel.append(scale_shift_absrel(depth, v.depth, v.valid))
+            pred_inv = out.mask[k].numpy() <= 0.5
+            if (~v.valid).any() or pred_inv.any():
+                ious.append(sky_iou(pred_inv, ~v.valid))
+    return {
+        "absrel": float(np.mean(absrel)),
+        "sky_iou": float(np.mean(ious)) if ious else float("nan"),
+        "views": len(absrel),
+        "views_with_sky": len(ious),
+    }
+
+
+def _images(views: list[SyntheticView]) -> torch.Tensor:
+    return torch.stack([torch.from_numpy(v.image).permute(2, 0, 1).float() / 127.5 - 1 for v in views])
+
+
+@torch.no_grad()
+def evaluate_pairs(model, scenes: list[list[SyntheticView]]) -> dict:
+    """Every ordered pair of each scene: AbsRel of view 1's depth (median scaling)."""
+    vals = []
+    for views in scenes:
+        pairs = make_pairs(len(views), "complete")
+        pred = run_pairs(model, _images(views), pairs, progress=False)
+        for e, (i, _) in enumerate(pred.edges.tolist()):
+            vals.append(median_scaled_absrel(pred.pts1[e, ..., 2].numpy(), views[i].depth, views[i].valid))
+    return {"absrel": float(np.mean(vals)), "pairs": len(vals)}
+
+
+@torch.no_grad()
+def evaluate_multiview(model, scenes: list[list[SyntheticView]], iters: int = 14) -> dict:
+    """Cameras after global alignment of the complete graph: mean RRA/RTA@5/10/15 and mAA@30."""
+    rows = []
+    for views in scenes:
+        pred = run_pairs(model, _images(views), make_pairs(len(views), "complete"), progress=False)
+        res = global_align(pred, n_views=len(views), iters=iters)
+        rows.append(pose_metrics(res.cam2world.double().numpy(), np.stack([v.cam2world for v in views])))
+    out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+    out["sequences"] = len(rows)
+    return out

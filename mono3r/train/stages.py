@@ -1,0 +1,214 @@
+"""The three training stages of Mono3R-mini, each a model, its trainable parameters and its loss.
+
+- ``pairwise``: a DUSt3R-architecture :class:`~mono3r.models.PairwiseNet` (DPT head) with
+  DUSt3R's confidence-aware loss; from random init (all parameters), or fine-tuning a trained
+  one (``init`` given, ``train_decoder_blocks = k``: the last k decoder blocks of each view and
+  the heads, which is ``dust3r-mini``'s fair baseline of the ``mono3r`` stage).
+- ``monocular``: a MoGe-v1-architecture model with a small DINOv2 backbone and MoGe's objective
+  (:func:`~mono3r.train.losses.moge_loss`); view 1 of each pair is a training image.
+- ``mono3r``: the paper's stage. Monocular branch frozen; trained: the last ``k`` decoder blocks
+  and heads + refiner (``paper``), heads + refiner (``heads-refiner``, the paper's Opt.1) or the
+  refiner alone (``refiner``, Opt.2); ``L_pair + L_refine`` over ``N`` refinement iterations.
+
+Batches are ``(view1, view2)`` dicts from :class:`~mono3r.data.ViewPairDataset`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ..geometry.pointmaps import depth_to_points
+from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
+from ..models.monocular import MoGeV1
+from ..models.pairwise import PairwiseConfig
+from .losses import moge_loss, mono3r_loss, pair_loss
+
+# Mono3R-mini's architectures (sized for a 2-core CPU; see docs/model_card.md).
+MINI_PAIRWISE = PairwiseConfig(
+    img_size=(224, 224),
+    patch_size=16,
+    enc_embed_dim=192,
+    enc_depth=6,
+    enc_num_heads=3,
+    dec_embed_dim=192,
+    dec_depth=4,
+    dec_num_heads=3,
+    head_type="dpt",
+    depth_mode=("exp", -math.inf, math.inf),
+    conf_mode=("exp", 1, math.inf),
+    dpt_feature_dim=48,
+    dpt_last_dim=32,
+    dpt_layer_dims=(32, 48, 96, 192),
+)
+MINI_MONOCULAR = dict(
+    encoder="dinov2_vitmini14",
+    intermediate_layers=4,
+    dim_proj=128,
+    dim_upsample=[96, 64, 32],
+    dim_times_res_block_hidden=1,
+    num_res_blocks=1,
+    remap_output="exp",
+    res_block_norm="group_norm",
+    num_tokens_range=[256, 256],
+    last_res_blocks=0,
+    last_conv_channels=16,
+    last_conv_size=1,
+)
+TRAINABLE = ("paper", "heads-refiner", "refiner")
+STAGES = ("pairwise", "monocular", "mono3r")
+
+
+def gt_in_view1_frame(view1: dict, view2: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """Both views' world points ``(B, H, W, 3)`` expressed in view 1's camera frame."""
+    w2c = torch.linalg.inv(view1["camera_pose"].double())
+    out = []
+    for v in (view1, view2):
+        p = v["pts3d"].double()
+        out.append((p @ w2c[:, None, :3, :3].transpose(-1, -2) + w2c[:, None, None, :3, 3]).float())
+    return out[0], out[1]
+
+
+def decoder_blocks_and_heads(net: PairwiseNet, k: int) -> list[nn.Module]:
+    """The last ``k`` decoder blocks of each view (``k = 0``: none), the decoder norm and both
+    heads: what the paper fine-tunes of the pairwise branch."""
+    n = len(net.dec_blocks)
+    if not 0 <= k <= n:
+        raise ValueError(f"train_decoder_blocks={k}: expected 0..{n} (this decoder has {n} blocks)")
+    mods = [*net.dec_blocks[n - k :], *net.dec_blocks2[n - k :], net.downstream_head1, net.downstream_head2]
+    if k > 0:
+        mods.append(net.dec_norm)  # the norm after the last block: trained with it
+    return mods
+
+
+def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
+    """Trainable parameters in two groups: with weight decay, and without it for norms, biases,
+    tokens and position tables (1-D tensors and the named embeddings)."""
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        skip = p.ndim <= 1 or any(s in name for s in ("token", "pos_embed", "position"))
+        (no_decay if skip else decay).append(p)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+@dataclass
+class StageSpec:
+    """What defines a stage's model and trainable set (saved with its training state)."""
+
+    stage: str
+    train_decoder_blocks: int | None = None  # None: the stage's default
+    trainable: str = "paper"
+    refine_iters: int = 2
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+class Task:
+    """A stage's model, trainable parameters, loss and export. ``net`` is what the loss calls:
+    the model itself, or its DistributedDataParallel wrapper (set by the training loop)."""
+
+    spec: StageSpec
+    model: nn.Module
+    net: nn.Module | None = None
+
+    def forward(self, *args):
+        return (self.net or self.model)(*args)
+
+    def loss(self, v1: dict, v2: dict, device: torch.device) -> tuple[torch.Tensor, dict[str, float]]:
+        raise NotImplementedError
+
+    def export(self, path) -> None:
+        raise NotImplementedError
+
+    def kind(self) -> str:
+        return self.spec.stage
+
+
+class PairwiseTask(Task):
+    def __init__(self, spec: StageSpec, init: PairwiseNet | None = None):
+        self.spec = spec
+        self.model = init if init is not None else PairwiseNet(MINI_PAIRWISE)
+        k = spec.train_decoder_blocks
+        if k is None:
+            self.model.requires_grad_(True)
+        else:
+            self.model.requires_grad_(False)
+            for m in decoder_blocks_and_heads(self.model, k):
+                m.requires_grad_(True)
+        _freeze_unused_dpt_unit(self.model)
+
+    def loss(self, v1, v2, device):
+        gt1, gt2 = gt_in_view1_frame(v1, v2)
+        out = self.forward(v1["img"].to(device), v2["img"].to(device))
+        m1, m2 = v1["valid_mask"].to(device), v2["valid_mask"].to(device)
+        loss = pair_loss(out.pts1, out.pts2, out.conf1, out.conf2, gt1.to(device), gt2.to(device), m1, m2)
+        return loss, {"pair": loss.item()}
+
+    def export(self, path):
+        from ..checkpoints.dust3r import save_pairwise
+
+        save_pairwise(self.model, path)
+
+
+class MonocularTask(Task):
+    def __init__(self, spec: StageSpec, init: MoGeV1 | None = None):
+        self.spec = spec
+        self.model = init if init is not None else MoGeV1(**MINI_MONOCULAR)
+        self.model.requires_grad_(True)
+
+    def loss(self, v1, v2, device):
+        # View 1 of each pair: over an epoch every view appears in that role anyway.
+        img = (v1["img"].to(device) + 1) / 2
+        depth, K, valid = (v1[k].to(device) for k in ("depthmap", "camera_intrinsics", "valid_mask"))
+        gt = depth_to_points(depth, K)
+        h, w = img.shape[-2:]
+        out = self.forward(img, math.ceil(h * w / 196))
+        res = moge_loss(out.points, out.mask, gt, valid)
+        return res.total, {"points": res.points.item(), "mask": res.mask.item()}
+
+    def export(self, path):
+        from ..checkpoints.moge import save_monocular
+
+        save_monocular(self.model, path)
+
+
+class Mono3RTask(Task):
+    def __init__(self, spec: StageSpec, pairwise: PairwiseNet, monocular: MoGeV1, refiner: Refiner | None = None):
+        self.spec = spec
+        mono_dim = Mono3R.mono_feature_dim(monocular)
+        refiner = refiner or Refiner(
+            RefinerConfig(pair_dim=pairwise.cfg.dpt_last_dim, mono_dim=mono_dim, iters=spec.refine_iters)
+        )
+        refiner.cfg.iters = spec.refine_iters
+        self.model = Mono3R(pairwise, monocular, refiner)
+        if spec.trainable not in TRAINABLE:
+            raise ValueError(f"trainable={spec.trainable!r}: expected one of {TRAINABLE}")
+        k = 2 if spec.train_decoder_blocks is None else spec.train_decoder_blocks
+        if spec.trainable == "refiner":  # Opt.2
+            self.model.requires_grad_(False)
+            self.model.refiner.requires_grad_(True)
+        else:  # paper: k blocks + heads + refiner; Opt.1: heads + refiner (k = 0)
+            self.model.set_trainable(k if spec.trainable == "paper" else 0)
+
+    def loss(self, v1, v2, device):
+        gt1, gt2 = gt_in_view1_frame(v1, v2)
+        out = self.forward(v1["img"].to(device), v2["img"].to(device))
+        m1, m2 = v1["valid_mask"].to(device), v2["valid_mask"].to(device)
+        res = mono3r_loss(out, gt1.to(device), gt2.to(device), m1, m2)
+        return res.total, {"pair": res.pair.item(), "refine": float(res.refine.detach())}
+
+    def export(self, path):
+        self.model.save(path)
+
+
+def _freeze_unused_dpt_unit(net: PairwiseNet) -> None:
+    if net.cfg.head_type == "dpt":
+        for head in (net.downstream_head1, net.downstream_head2):
+            # The coarsest fusion block has no skip input: this unit never runs (kept for the keys).
+            head.dpt.scratch.refinenet4.resConfUnit1.requires_grad_(False)

@@ -1,0 +1,91 @@
+"""Training state as one atomic file: model, optimizer, counters and RNG in a single
+``.safetensors`` (tensors) whose header holds the rest as JSON. Written to a temporary file
+and renamed, so a kill at any moment leaves the previous complete state or the new one, never
+weights of one step with the optimizer of another. Nothing is unpickled on load.
+
+Tensor names: ``model.<state-dict key>``, ``optim.<param index>.<state key>`` (AdamW:
+``step``, ``exp_avg``, ``exp_avg_sq``), ``rng.torch`` (the CPU generator's state).
+Header ``mono3r_train``: ``{"step", "epoch", "batch", "config", "param_groups"}``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from safetensors.torch import save_file
+from torch import nn
+
+from ..checkpoints.errors import CheckpointError
+from ..checkpoints.state_dict import alias_groups, atomic_write, read_safetensors
+
+HEADER_KEY = "mono3r_train"
+
+
+@dataclass
+class Position:
+    """Where training stands: optimizer steps taken, the epoch, and batches done in it."""
+
+    step: int = 0
+    epoch: int = 0
+    batch: int = 0
+
+
+def save_train_state(path, model: nn.Module, opt: torch.optim.Optimizer, pos: Position, config: dict) -> Path:
+    aliases = alias_groups(model)
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items() if k not in aliases}
+    sd = opt.state_dict()
+    for idx, st in sd["state"].items():
+        for key, val in st.items():
+            t = val if isinstance(val, torch.Tensor) else torch.tensor(val)
+            tensors[f"optim.{idx}.{key}"] = t.detach().cpu().contiguous()
+    tensors["rng.torch"] = torch.get_rng_state()
+    groups = [{k: v for k, v in g.items() if k != "params"} | {"params": g["params"]} for g in sd["param_groups"]]
+    header = {"step": pos.step, "epoch": pos.epoch, "batch": pos.batch, "config": config, "param_groups": groups}
+    meta = {HEADER_KEY: json.dumps(header)}
+    return atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=meta))
+
+
+def load_train_state(path, model: nn.Module, opt: torch.optim.Optimizer, config: dict | None = None) -> Position:
+    """Restore ``model``, ``opt`` and the torch RNG in place from ``path``; returns the position.
+
+    ``config``: the run's architecture-relevant settings; a state written with other values is
+    refused (resuming it would silently train another model)."""
+    tensors, meta = read_safetensors(path)
+    if HEADER_KEY not in meta:
+        raise CheckpointError(path, "not a mono3r training state (no mono3r_train header)")
+    try:
+        header = json.loads(meta[HEADER_KEY])
+        pos = Position(int(header["step"]), int(header["epoch"]), int(header["batch"]))
+        groups = header["param_groups"]
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(path, f"malformed training-state header: {e}") from None
+    if config is not None:
+        saved = header.get("config", {})
+        diff = {k: (saved.get(k), v) for k, v in config.items() if saved.get(k) != v}
+        if diff:
+            shown = ", ".join(f"{k}: saved {a!r}, now {b!r}" for k, (a, b) in sorted(diff.items())[:6])
+            raise CheckpointError(path, f"was written by a run with other settings ({shown}); use another --out")
+    model_state = {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")}
+    aliases = alias_groups(model)
+    for alias, canon in aliases.items():
+        if canon in model_state:
+            model_state[alias] = model_state[canon]
+    try:
+        model.load_state_dict(model_state, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(path, f"model tensors do not fit this run's model: {str(e)[:400]}") from None
+    state: dict[int, dict] = {}
+    for k, v in tensors.items():
+        if k.startswith("optim."):
+            _, idx, key = k.split(".", 2)
+            state.setdefault(int(idx), {})[key] = v
+    if len(groups) != len(opt.param_groups) or any(
+        len(g["params"]) != len(h["params"]) for g, h in zip(groups, opt.param_groups)
+    ):
+        raise CheckpointError(path, "optimizer parameter groups do not match this run's trainable parameters")
+    opt.load_state_dict({"state": state, "param_groups": groups})
+    torch.set_rng_state(tensors["rng.torch"])
+    return pos
