@@ -25,10 +25,16 @@ def _cmd_info(args) -> int:
 def _cmd_reconstruct(args) -> int:
     import time
 
+    from .checkpoints.registry import DEFAULT_MODEL
     from .io.export import export_all
     from .multiview import reconstruct
 
     t0 = time.perf_counter()
+    if args.checkpoint is None:
+        print(f"model: {DEFAULT_MODEL} (the shipped default, trained on synthetic scenes; docs/model_card.md)")
+    gt_file = args.gt
+    if gt_file is None and len(args.images) == 1 and (Path(args.images[0]) / "gt.json").is_file():
+        gt_file = str(Path(args.images[0]) / "gt.json")
     scene = reconstruct(
         args.images,
         checkpoint=args.checkpoint,
@@ -66,7 +72,37 @@ def _cmd_reconstruct(args) -> int:
         )
     for k, p in files.items():
         print(f"  {k:8s} -> {p}")
+    if gt_file is not None:
+        _print_camera_errors(scene, gt_file)
     return 0
+
+
+def _print_camera_errors(scene, gt_file: str) -> None:
+    """Per-camera rotation and position errors against a gt.json (after global alignment)."""
+    import json
+
+    import numpy as np
+
+    from .eval.metrics import camera_errors, pose_metrics
+
+    try:
+        gt = json.loads(Path(gt_file).read_text())
+        by_name = {im["name"]: np.asarray(im["cam2world"], dtype=np.float64) for im in gt["images"]}
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"--gt {gt_file}: not a gt.json with images[name, cam2world]: {e}") from None
+    missing = [n for n in scene.names if n not in by_name]
+    if missing:
+        raise ValueError(f"--gt {gt_file}: no camera for {', '.join(missing[:5])}")
+    true = np.stack([by_name[n] for n in scene.names])
+    err = camera_errors(scene.cam2world, true)
+    pm = pose_metrics(scene.cam2world, true)
+    print(f"cameras vs {gt_file} (after the best global rotation / Sim(3) of the centres):")
+    for n, r, c in zip(scene.names, err["rot_deg"], err["centre_err"]):
+        print(f"  {n:24s} rotation {r:6.2f} deg   position {100 * c:6.1f} % of the trajectory size")
+    print(
+        f"  max rotation error {err['rot_deg'].max():.2f} deg; RRA@15 {pm['RRA@15']:.3f}  RTA@15 {pm['RTA@15']:.3f}"
+        f"  mAA@30 {pm['mAA@30']:.3f}"
+    )
 
 
 def _cmd_synth(args) -> int:
@@ -242,11 +278,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     rec = sub.add_parser("reconstruct", help="reconstruct a scene from photos")
     rec.add_argument("images", nargs="+", help="image files and/or folders")
-    rec.add_argument("--checkpoint", required=True, help="DUSt3R (.pth / HF folder / ours) or Mono3R checkpoint")
-    rec.add_argument("--mono", help="MoGe model.pt (with a DUSt3R checkpoint: Mono3R with a fresh refiner)")
+    rec.add_argument(
+        "--checkpoint",
+        help="Mono3R or DUSt3R checkpoint (.pth / HF folder / ours) or a shipped name: mono3r-mini (the default), "
+        "dust3r-mini",
+    )
+    rec.add_argument(
+        "--mono", help="MoGe model.pt to pair with a DUSt3R checkpoint (its refiner is untrained: the identity)"
+    )
     rec.add_argument("--out", required=True, help="output folder")
     rec.add_argument("--graph", default="complete", help="complete | swin-K | logwin-K | oneref-I (default complete)")
-    rec.add_argument("--size", type=int, default=512, help="224 or 512 (as the checkpoint was trained)")
+    rec.add_argument(
+        "--size", type=int, help="224 or 512; default: the size the checkpoint was trained at (512 for .pth / HF)"
+    )
+    rec.add_argument(
+        "--gt",
+        help="gt.json with the true cameras (per image: name, cam2world, K) to compare against; default: "
+        "IMAGES/gt.json when one folder with such a file is given",
+    )
     rec.add_argument("--iters", type=int, default=14, help="global-alignment iterations (default 14)")
     rec.add_argument("--min-conf", type=float, default=3.0, help="confidence threshold for exported points")
     rec.add_argument("--device", default="cpu", help="cpu | cuda | mps")

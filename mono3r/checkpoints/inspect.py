@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 
 from .dust3r import build_pairwise, config_from_kwargs, detect_format, read_hf_folder, read_official_pth
 from .errors import CheckpointError, safe_torch_load
 from .moge import build_monocular, read_moge_pt
-from .state_dict import read_ours
+from .state_dict import ours_recipe, read_ours
 
 
 @dataclass
@@ -60,6 +61,15 @@ def inspect_checkpoint(path) -> CheckpointInfo:
             )
         cfg, state = read_official_pth(path, ckpt)
         return _describe_pairwise("official DUSt3R .pth (torch zip, weights_only)", build_pairwise(path, cfg, state))
+    info = _describe_ours(path)
+    recipe = ours_recipe(path)
+    if recipe:
+        for k, v in recipe.items():
+            info.details[f"recipe: {k}"] = v if isinstance(v, str) else json.dumps(v)
+    return info
+
+
+def _describe_ours(path) -> CheckpointInfo:
     kind, config, state = read_ours(path)
     fmt_name = f"mono3r safetensors + JSON config ({kind})"
     if kind == "pairwise":

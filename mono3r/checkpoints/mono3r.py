@@ -16,13 +16,13 @@ from .errors import CheckpointError
 from .state_dict import load_strict, read_ours, save_ours
 
 
-def save_mono3r(model: Mono3R, path) -> Path:
+def save_mono3r(model: Mono3R, path, recipe: dict | None = None, dtype: torch.dtype | None = None) -> Path:
     config = {
         "pairwise": model.pairwise.cfg.to_dict(),
         "monocular": {"version": model.monocular.version, "model_config": model.monocular.config},
         "refiner": model.refiner.cfg.to_dict(),
     }
-    return save_ours(path, model, "mono3r", config)
+    return save_ours(path, model, "mono3r", config, recipe=recipe, dtype=dtype)
 
 
 PARTS = ("pairwise", "monocular", "refiner")

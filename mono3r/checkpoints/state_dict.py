@@ -119,13 +119,46 @@ def atomic_write(path, write) -> Path:
     return path
 
 
-def save_ours(path, model: nn.Module, kind: str, config: dict) -> Path:
+def save_ours(
+    path,
+    model: nn.Module,
+    kind: str,
+    config: dict,
+    recipe: dict | None = None,
+    dtype: torch.dtype | None = None,
+    base: dict | None = None,
+) -> Path:
     """Our format: one ``.safetensors`` file, unique tensors only, with ``{"kind", "config"}``
-    JSON in the header metadata under ``"mono3r"``."""
+    JSON in the header metadata under ``"mono3r"`` (and ``"recipe"``: how the weights were
+    made, shown by ``mono3r info``). ``dtype``: store floating-point tensors in it (e.g. float16
+    for shipping; loading casts back to the model's dtype). ``base``: ``{"name": shipped model,
+    "prefix": its tensor prefix}`` to store only the tensors that differ from it."""
     aliases = alias_groups(model)
-    tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items() if k not in aliases}
-    meta = {OUR_FORMAT_KEY: json.dumps({"kind": kind, "format_version": 1, "config": config})}
+    tensors = {}
+    for k, v in model.state_dict().items():
+        if k not in aliases:
+            v = v.detach().cpu()
+            tensors[k] = (v.to(dtype) if dtype is not None and v.is_floating_point() else v).contiguous()
+    info = {"kind": kind, "format_version": 1, "config": config}
+    if recipe is not None:
+        info["recipe"] = recipe
+    if base is not None:
+        # Store only the tensors that differ from the shipped base model's (see _with_base).
+        ref, _ = read_safetensors(_base_file(path, base["name"]), base["prefix"])
+        tensors = {k: v for k, v in tensors.items() if k not in ref or not torch.equal(ref[k].to(v.dtype), v)}
+        info["base"] = base
+    meta = {OUR_FORMAT_KEY: json.dumps(info)}
     return atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=meta))
+
+
+def ours_recipe(path) -> dict | None:
+    """The ``recipe`` a file in our format was saved with (header only), or None."""
+    _, meta = read_safetensors(path, prefix=_NO_TENSORS)
+    try:
+        recipe = json.loads(meta.get(OUR_FORMAT_KEY, "{}")).get("recipe")
+    except (json.JSONDecodeError, AttributeError):
+        return None
+    return recipe if isinstance(recipe, dict) else None
 
 
 def ours_kind(path) -> str:
@@ -142,6 +175,30 @@ def read_ours(path, prefix: str | None = None) -> tuple[str, dict, dict[str, tor
         raise CheckpointError(path, "safetensors file without mono3r metadata (not our format)")
     try:
         info = json.loads(meta[OUR_FORMAT_KEY])
-        return info["kind"], info["config"], tensors
+        kind, config = info["kind"], info["config"]
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise CheckpointError(path, f"malformed mono3r metadata: {e}") from None
+    base = info.get("base")
+    if base is not None and prefix != _NO_TENSORS:
+        tensors = _with_base(path, base, prefix, tensors)
+    return kind, config, tensors
+
+
+def _with_base(path, base, prefix: str | None, tensors: dict) -> dict:
+    """A file that stores only what differs from a shipped model: ``base = {"name", "prefix"}``
+    names a shipped checkpoint (nothing else: a file never points at arbitrary paths) and the
+    prefix of its tensors this file builds on; this file's own tensors take precedence."""
+    from .registry import is_shipped_name
+
+    if not isinstance(base, dict) or not is_shipped_name(base.get("name")) or not isinstance(base.get("prefix"), str):
+        raise CheckpointError(path, "a 'base' in the metadata must name a shipped model and a tensor prefix")
+    base_tensors, _ = read_safetensors(_base_file(path, base["name"]), base["prefix"] + (prefix or ""))
+    return {**base_tensors, **tensors}
+
+
+def _base_file(path, name: str) -> Path:
+    """The shipped model ``name`` beside ``path`` (a folder of shipped files), else the package's."""
+    from .registry import SHIPPED, resolve_checkpoint
+
+    sibling = Path(path).parent / SHIPPED[name]
+    return sibling if sibling.is_file() else resolve_checkpoint(name)

@@ -123,6 +123,16 @@ class Mono3R(nn.Module):
         ref = Refiner(RefinerConfig(pair_dim=p.cfg.dpt_last_dim, mono_dim=cls.mono_feature_dim(m), **refiner_kwargs))
         return cls(p, m, ref).to(device)
 
+    @classmethod
+    def pretrained(cls, name: str = "mono3r-mini", device="cpu") -> Mono3R:
+        """A shipped model (all parts), in eval mode: ``mono3r-mini`` (default) is trained from
+        scratch on synthetic scenes, see ``docs/model_card.md``."""
+        from ..checkpoints.registry import SHIPPED, resolve_checkpoint
+
+        if name not in SHIPPED:
+            raise ValueError(f"unknown shipped model {name!r}: expected one of {sorted(SHIPPED)}")
+        return cls.load(resolve_checkpoint(name), device=device).eval()
+
     def save(self, path):
         from ..checkpoints.mono3r import save_mono3r
 
