@@ -179,7 +179,7 @@ def test_mixed_aspect_ratios_and_plain_dust3r(tmp_path):
         PIL.Image.fromarray(rng.integers(0, 255, (h, w, 3), dtype=np.uint8)).save(d / f"m{k}.png")
     scene = reconstruct(d, checkpoint=parity_file("dust3r", "models", "tiny_linear.pth"), size=64, progress=False)
     assert scene.info["cropped_to_common_size"] and scene.hw == (48, 48)
-    assert scene.info["model"] == "PairwiseNet"
+    assert scene.info["model"].startswith("pairwise only")
 
 
 def test_memory_limit_says_how_many_images_fit(photos):

@@ -217,7 +217,14 @@ def test_moge_loss_zero_for_perfect_prediction_and_counts_mask_errors():
     valid = torch.rand(2, 6, 6, generator=g) > 0.3
     pred = gt * 0.5 - torch.tensor([0, 0, 0.3])  # affine: scale and z-shift only
     res = moge_loss(pred, valid.float(), gt, valid)
-    assert res.total.item() < 1e-5
+    assert res.points.item() < 1e-5 and res.mask.item() == 0.0
+    # the gauge term pulls the free global scale towards mean log z = 0, and only that
+    pred_g = pred.clone().requires_grad_(True)
+    moge_loss(pred_g, valid.float(), gt, valid).total.backward()
+    step = pred_g - 0.1 * pred_g.grad
+    again = moge_loss(step.detach(), valid.float(), gt, valid)
+    assert abs(torch.log(step[..., 2]).mean()) < abs(torch.log(pred[..., 2]).mean())
+    assert again.points.item() < 0.05
     wrong = moge_loss(pred, 1 - valid.float(), gt, valid)
     assert wrong.mask.item() == pytest.approx(1.0)
     shifted = pred.clone()

@@ -144,7 +144,7 @@ def save_ours(
         info["recipe"] = recipe
     if base is not None:
         # Store only the tensors that differ from the shipped base model's (see _with_base).
-        ref, _ = read_safetensors(_base_file(path, base["name"]), base["prefix"])
+        ref, _ = read_safetensors(_base_file(path, base), base["prefix"])
         tensors = {k: v for k, v in tensors.items() if k not in ref or not torch.equal(ref[k].to(v.dtype), v)}
         info["base"] = base
     meta = {OUR_FORMAT_KEY: json.dumps(info)}
@@ -188,17 +188,16 @@ def _with_base(path, base, prefix: str | None, tensors: dict) -> dict:
     """A file that stores only what differs from a shipped model: ``base = {"name", "prefix"}``
     names a shipped checkpoint (nothing else: a file never points at arbitrary paths) and the
     prefix of its tensors this file builds on; this file's own tensors take precedence."""
-    from .registry import is_shipped_name
-
-    if not isinstance(base, dict) or not is_shipped_name(base.get("name")) or not isinstance(base.get("prefix"), str):
-        raise CheckpointError(path, "a 'base' in the metadata must name a shipped model and a tensor prefix")
-    base_tensors, _ = read_safetensors(_base_file(path, base["name"]), base["prefix"] + (prefix or ""))
+    base_tensors, _ = read_safetensors(_base_file(path, base), base["prefix"] + (prefix or ""))
     return {**base_tensors, **tensors}
 
 
-def _base_file(path, name: str) -> Path:
-    """The shipped model ``name`` beside ``path`` (a folder of shipped files), else the package's."""
-    from .registry import SHIPPED, resolve_checkpoint
+def _base_file(path, base) -> Path:
+    """The shipped model ``base["name"]`` beside ``path`` (a folder of shipped files), else the
+    package's. Anything but a shipped name and a string prefix is refused."""
+    from .registry import SHIPPED, is_shipped_name, resolve_checkpoint
 
-    sibling = Path(path).parent / SHIPPED[name]
-    return sibling if sibling.is_file() else resolve_checkpoint(name)
+    if not isinstance(base, dict) or not is_shipped_name(base.get("name")) or not isinstance(base.get("prefix"), str):
+        raise CheckpointError(path, "a 'base' must name a shipped model (mono3r-mini, ...) and a tensor prefix")
+    sibling = Path(path).parent / SHIPPED[base["name"]]
+    return sibling if sibling.is_file() else resolve_checkpoint(base["name"])

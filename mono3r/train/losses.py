@@ -125,7 +125,12 @@ class MonoLossOutput:
 
 
 def moge_loss(
-    points: torch.Tensor, mask: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, mask_weight: float = 1.0
+    points: torch.Tensor,
+    mask: torch.Tensor,
+    gt: torch.Tensor,
+    valid: torch.Tensor,
+    mask_weight: float = 1.0,
+    anchor_weight: float = 0.1,
 ) -> MonoLossOutput:
     """MoGe-v1's objective on affine-invariant points.
 
@@ -133,7 +138,8 @@ def moge_loss(
     > 0.5), ``gt (B, H, W, 3)`` camera-frame ground truth, ``valid (B, H, W)`` bool (False on
     sky). Points: ``mean |s p + t e_z - q|_1 / z_q`` over valid pixels after the robust
     scale/z-shift fit of :func:`fit_scale_zshift`. Mask: squared error of the raw mask against
-    ``valid`` (1 valid, 0 sky), over all pixels.
+    ``valid`` (1 valid, 0 sky), over all pixels. Plus ``anchor_weight * (mean log z)^2``, a
+    gauge term that keeps the scale-free prediction's scale near 1.
     """
     b = points.shape[0]
     p, q, v = points.reshape(b, -1, 3).float(), gt.reshape(b, -1, 3).float(), valid.reshape(b, -1)
@@ -142,4 +148,9 @@ def moge_loss(
     err = (aligned - q).abs().sum(-1) / q[..., 2].clamp_min(1e-6)
     lp = _masked_mean(err, v.to(err.dtype))
     lm = (mask.float() - valid.float()).square().mean()
-    return MonoLossOutput(lp + mask_weight * lm, lp, lm)
+    # The points term ignores the prediction's global scale, so with the exp remap its log-scale
+    # drifts freely (measured: to z ~ 1e-44 within 70 steps, where the fit and all gradients
+    # vanish). This term fixes that gauge at mean log z = 0 and leaves the shape alone.
+    log_z = torch.log(p[..., 2].clamp_min(1e-12))
+    anchor = (_masked_mean(log_z, v.to(log_z.dtype)) ** 2) * anchor_weight
+    return MonoLossOutput(lp + mask_weight * lm + anchor, lp, lm)

@@ -1,0 +1,173 @@
+"""Shipped models by name, recipes, honest labels, camera errors against gt.json, held-out
+metrics, seed splits, MoGe backbones of any size."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import PIL.Image
+import pytest
+import torch
+from conftest import tiny_checkpoints
+from safetensors.torch import save_file
+from scipy.spatial.transform import Rotation
+
+import mono3r.checkpoints.registry as registry
+from mono3r.checkpoints import CheckpointError, load_monocular, load_pairwise
+from mono3r.checkpoints.state_dict import read_safetensors, save_ours
+from mono3r.cli import main
+from mono3r.data.splits import EVAL, TRAIN, check_seeds
+from mono3r.data.synthetic import render_scene
+from mono3r.eval.heldout import median_scaled_absrel, scale_shift_absrel, sky_iou
+from mono3r.eval.metrics import camera_errors
+from mono3r.models import Mono3R
+from mono3r.models.monocular import MoGeV1
+from mono3r.multiview import reconstruct
+
+
+@pytest.fixture
+def fake_weights(tmp_path, monkeypatch):
+    """A weights folder holding the tiny parity models under the shipped names."""
+    model = Mono3R.from_checkpoints(**tiny_checkpoints())
+    with torch.no_grad():  # a trained refiner: its last conv is no longer zero
+        model.refiner.delta_head[-1].weight.normal_(0, 1e-3)
+    folder = tmp_path / "weights"
+    model.save(folder / "mono3r-mini.safetensors")
+    from mono3r.checkpoints.mono3r import save_mono3r
+
+    save_mono3r(model, folder / "mono3r-mini.safetensors", recipe={"steps": 123}, dtype=torch.float16)
+    monkeypatch.setattr(registry, "WEIGHTS_DIR", folder)
+    return folder, model
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("scene")
+    views = render_scene("indoor", n_views=3, size=(64, 64), seed=EVAL.start)
+    images = []
+    for k, v in enumerate(views):
+        PIL.Image.fromarray(v.image).save(d / f"v{k}.png")
+        images.append({"name": f"v{k}.png", "cam2world": v.cam2world.tolist(), "K": v.K.tolist()})
+    (d / "gt.json").write_text(json.dumps({"images": images}))
+    return d
+
+
+def test_shipped_name_is_the_default_everywhere(fake_weights, scene_dir, tmp_path, capsys):
+    folder, model = fake_weights
+    m = Mono3R.pretrained()
+    ref = model.refiner.delta_head[-1].weight.half().float()
+    assert torch.equal(m.refiner.delta_head[-1].weight, ref)  # stored in fp16, loaded as fp32
+    assert read_safetensors(folder / "mono3r-mini.safetensors")[0]["refiner.delta_head.2.weight"].dtype == torch.half
+    scene = reconstruct(scene_dir, size=64, iters=2, progress=False)
+    assert scene.info["model"] == "Mono3R (mono3r-mini)"
+    assert main(["info", "mono3r-mini"]) == 0
+    assert "recipe: steps" in capsys.readouterr().out
+    rc = main(["reconstruct", str(scene_dir), "--out", str(tmp_path / "o"), "--size", "64", "--iters", "2", "--quiet"])
+    out = capsys.readouterr().out
+    assert rc == 0 and "model: mono3r-mini (the shipped default" in out
+    assert "cameras vs" in out and "max rotation error" in out and out.count("rotation ") >= 3
+
+
+def test_missing_shipped_model_names_itself(tmp_path, monkeypatch):
+    monkeypatch.setattr(registry, "WEIGHTS_DIR", tmp_path)
+    with pytest.raises(CheckpointError, match="mono3r-mini"):
+        Mono3R.pretrained()
+    with pytest.raises(ValueError, match="unknown shipped model"):
+        Mono3R.pretrained("nope")
+
+
+def test_baseline_stored_as_differences_from_the_shipped_model(fake_weights):
+    folder, model = fake_weights
+    net = load_pairwise(tiny_checkpoints()["pairwise"])
+    with torch.no_grad():
+        net.downstream_head1.dpt.head[0].weight.add_(0.5)
+    path = save_ours(
+        folder / "dust3r-mini.safetensors",
+        net,
+        "pairwise",
+        net.cfg.to_dict(),
+        dtype=torch.float16,
+        base={"name": "mono3r-mini", "prefix": "pairwise."},
+    )
+    stored, _ = read_safetensors(path)
+    assert 0 < len(stored) < len(net.state_dict()) / 2 and "downstream_head1.dpt.head.0.weight" in stored
+    loaded = load_pairwise("dust3r-mini")
+    for k, v in net.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v.half().float()), k
+    # a base must be a shipped name, never a path: refused when saving and when loading
+    bad = folder / "bad.safetensors"
+    with pytest.raises(CheckpointError, match="shipped"):
+        save_ours(bad, net, "pairwise", net.cfg.to_dict(), base={"name": "/etc/passwd", "prefix": ""})
+    header = {"kind": "pairwise", "config": net.cfg.to_dict(), "base": {"name": str(path), "prefix": ""}}
+    save_file(stored, str(bad), metadata={"mono3r": json.dumps(header)})
+    with pytest.raises(CheckpointError, match="shipped"):
+        load_pairwise(bad)
+
+
+def test_untrained_refiner_is_labelled_pairwise_only(scene_dir):
+    ck = tiny_checkpoints()
+    with pytest.warns(UserWarning, match="identity"):
+        scene = reconstruct(
+            scene_dir, checkpoint=ck["pairwise"], mono=ck["monocular"], size=64, iters=1, progress=False
+        )
+    assert scene.info["model"].startswith("pairwise only") and "identity" in scene.info["model"]
+    model = Mono3R.from_checkpoints(**ck)
+    scene = reconstruct(scene_dir, model=model, size=64, iters=1, progress=False)
+    assert "Mono3R" not in scene.info["model"].split("(")[0]
+
+
+def test_camera_errors_known_cases():
+    rng = np.random.default_rng(0)
+    gt = np.tile(np.eye(4), (20, 1, 1))
+    gt[:, :3, :3] = Rotation.random(20, random_state=1).as_matrix()
+    gt[:, :3, 3] = rng.normal(size=(20, 3))
+    sim = np.eye(4)
+    sim[:3, :3] = Rotation.random(random_state=2).as_matrix()
+    sim[:3, 3] = [1, -2, 3]
+    pred = sim @ gt
+    pred[:, :3, 3] *= 1.0
+    e = camera_errors(pred, gt)
+    assert e["rot_deg"].max() < 1e-5 and e["centre_err"].max() < 1e-9
+    pred[7, :3, :3] = pred[7, :3, :3] @ Rotation.from_euler("z", 10, degrees=True).as_matrix()
+    e = camera_errors(pred, gt)
+    assert 9.0 < e["rot_deg"][7] < 10.0 and np.delete(e["rot_deg"], 7).max() < 0.6
+
+
+def test_heldout_depth_metrics_by_hand():
+    gt = np.full((4, 4), 2.0)
+    gt[:2] = 4.0
+    valid = np.ones((4, 4), bool)
+    assert median_scaled_absrel(3 * gt, gt, valid) == pytest.approx(0.0)
+    assert scale_shift_absrel(3 * gt - 1, gt, valid) == pytest.approx(0.0, abs=1e-12)
+    pred = gt.copy()
+    pred[0, 0] = 5.0  # one pixel 25 % off; medians unchanged (3.0 either way)
+    assert median_scaled_absrel(pred, gt, valid) == pytest.approx(0.25 / 16)
+    a = np.zeros((2, 2), bool)
+    b = a.copy()
+    a[0] = True
+    b[:, 0] = True
+    assert sky_iou(a, b) == pytest.approx(1 / 3) and sky_iou(a & False, b & False) == 1.0
+
+
+def test_seed_splits_are_disjoint_and_enforced(tmp_path, capsys):
+    assert TRAIN.stop <= EVAL.start and EVAL.stop <= 1_000_000
+    assert list(check_seeds("train", 10, 3)) == [10, 11, 12]
+    with pytest.raises(ValueError, match="eval"):
+        check_seeds("eval", EVAL.stop - 1, 2)
+    rc = main(["synth", "--out", str(tmp_path / "s"), "--seed", str(TRAIN.stop - 1), "--scenes", "2", "--quiet"])
+    assert rc == 2 and "train range" in capsys.readouterr().err and not (tmp_path / "s").exists()
+
+
+def test_moge_backbone_of_unlisted_size_loads(tmp_path):
+    from mono3r.checkpoints import save_monocular
+
+    dims = {"embed_dim": 48, "depth": 2, "num_heads": 2}
+    m = MoGeV1(encoder="dinov2_vitx14", encoder_dims=dims, dim_proj=32, dim_upsample=[32, 32, 32])
+    assert m.backbone.cfg.embed_dim == 48 and len(m.backbone.blocks) == 2
+    back = load_monocular(save_monocular(m, tmp_path / "m.safetensors"))
+    assert all(torch.equal(a, b) for a, b in zip(m.state_dict().values(), back.state_dict().values()))
+    with pytest.raises(ValueError, match="unknown DINOv2 backbone"):
+        MoGeV1(encoder="dinov2_vitx14")
+    with pytest.raises(ValueError, match="num_heads"):
+        MoGeV1(encoder="x", encoder_dims={"embed_dim": 48, "depth": 2, "num_heads": 5})
