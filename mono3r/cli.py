@@ -256,6 +256,33 @@ def _cmd_view(args) -> int:
     return 0
 
 
+def _finite_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if v != v or v in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number")
+    return v
+
+
+def _device(text: str) -> str:
+    """``cpu``, ``cuda``, ``cuda:N`` or ``mps``, checked against what this torch build can use."""
+    import torch
+
+    kind, _, index = text.partition(":")
+    if kind not in ("cpu", "cuda", "mps") or (index and not index.isdigit()) or (index and kind != "cuda"):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected cpu, cuda, cuda:N or mps")
+    if kind == "cuda":
+        if not torch.cuda.is_available():
+            raise argparse.ArgumentTypeError(f"{text!r}: this torch build sees no CUDA device (install a CUDA build)")
+        if index and int(index) >= torch.cuda.device_count():
+            raise argparse.ArgumentTypeError(f"{text!r}: only {torch.cuda.device_count()} CUDA device(s) visible")
+    if kind == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        raise argparse.ArgumentTypeError(f"{text!r}: MPS is not available on this machine")
+    return text
+
+
 def _int_at_least(lo: int):
     def parse(text: str) -> int:
         try:
@@ -296,9 +323,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="gt.json with the true cameras (per image: name, cam2world, K) to compare against; default: "
         "IMAGES/gt.json when one folder with such a file is given",
     )
-    rec.add_argument("--iters", type=int, default=14, help="global-alignment iterations (default 14)")
-    rec.add_argument("--min-conf", type=float, default=3.0, help="confidence threshold for exported points")
-    rec.add_argument("--device", default="cpu", help="cpu | cuda | mps")
+    rec.add_argument("--iters", type=_int_at_least(1), default=14, help="global-alignment iterations (default 14)")
+    rec.add_argument(
+        "--min-conf", type=_finite_float, default=3.0, help="confidence threshold for exported points (default 3)"
+    )
+    rec.add_argument("--device", type=_device, default="cpu", help="cpu | cuda | cuda:N | mps")
     rec.add_argument(
         "--dtype",
         choices=["fp32", "bf16", "fp16"],
@@ -311,7 +340,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --dtype bf16/fp16: run both branches' heads and the refiner in it too (faster)",
     )
     rec.add_argument(
-        "--batch-size", type=int, default=2, help="pairs decoded at once, and images per batch of the encoders"
+        "--batch-size",
+        type=_int_at_least(1),
+        default=2,
+        help="pairs decoded at once, and images per batch of the encoders (default 2)",
     )
     rec.add_argument("--quiet", action="store_true", help="no progress bars")
     rec.set_defaults(func=_cmd_reconstruct)
@@ -341,17 +373,17 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("eval", help="evaluate on a benchmark (paper metrics, per-sequence JSON, summary table)")
     ev.add_argument("--benchmark", required=True, choices=["synthetic", "7scenes", "nrgbd", "dtu", "eth3d", "tnt"])
     ev.add_argument("--root", help="dataset root (not needed for synthetic)")
-    ev.add_argument("--checkpoint", required=True)
+    ev.add_argument("--checkpoint", default="mono3r-mini", help="model to evaluate (default: the shipped mono3r-mini)")
     ev.add_argument("--mono", help="MoGe model.pt (with a DUSt3R checkpoint)")
     ev.add_argument("--baseline", choices=["dust3r", "none"], default="dust3r")
     ev.add_argument("--out", required=True)
-    ev.add_argument("--frames", type=int, default=10)
-    ev.add_argument("--seed", type=int, default=0)
-    ev.add_argument("--size", type=int, default=224)
-    ev.add_argument("--iters", type=int, default=14)
-    ev.add_argument("--max-sequences", type=int)
+    ev.add_argument("--frames", type=_int_at_least(2), default=10, help="frames per sequence (default 10)")
+    ev.add_argument("--seed", type=int, default=0, help="seed of the frame sampling (default 0)")
+    ev.add_argument("--size", type=int, default=224, help="image size (default 224)")
+    ev.add_argument("--iters", type=_int_at_least(1), default=14, help="global-alignment iterations (default 14)")
+    ev.add_argument("--max-sequences", type=_int_at_least(1), help="evaluate only the first N sequences")
     ev.add_argument("--pose", choices=["align", "pnp"], default="align", help="cameras from alignment or PnP")
-    ev.add_argument("--quiet", action="store_true")
+    ev.add_argument("--quiet", action="store_true", help="no progress bars")
     ev.set_defaults(func=_cmd_eval)
 
     tr = sub.add_parser(
@@ -403,7 +435,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--time-budget", type=float, help="seconds; stop cleanly with a checkpoint when exceeded")
     tr.add_argument("--workers", type=_int_at_least(0), default=0, help="data-loader worker processes")
     tr.add_argument("--seed", type=int, default=0, help="seed of data order, crops and init")
-    tr.add_argument("--device", default="cpu", help="cpu | cuda (cuda:LOCAL_RANK under torchrun) | cuda:N")
+    tr.add_argument(
+        "--device", type=_device, default="cpu", help="cpu | cuda (cuda:LOCAL_RANK under torchrun) | cuda:N"
+    )
     tr.add_argument(
         "--precision", choices=["auto", "fp32", "bf16"], default="auto", help="auto: bf16 autocast where native"
     )
@@ -420,12 +454,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    parser.add_argument("--debug", action="store_true", help="show the full traceback of an unexpected error")
+    args = parser.parse_args(argv)
     try:
         return args.func(args)
     except (ValueError, OSError, MemoryError) as e:
         # Our loaders raise ValueError subclasses whose message names the file and the problem.
+        if args.debug:
+            raise
         print(f"mono3r {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"mono3r {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # anything unanticipated: short and reportable, traceback with --debug
+        if args.debug:
+            raise
+        print(
+            f"mono3r {args.command}: unexpected {type(e).__name__}: {str(e)[:300]}\n"
+            "  this is a bug in mono3r: please report it with the command and the output of --debug",
+            file=sys.stderr,
+        )
         return 2
 
 

@@ -211,6 +211,15 @@ def test_fit_scale_zshift_is_robust_and_exact():
     assert torch.allclose(s, torch.full((3,), 2.5), atol=1e-4) and torch.allclose(t, torch.full((3,), 0.4), atol=1e-4)
 
 
+def test_fit_scale_zshift_never_mirrors():
+    g = torch.Generator().manual_seed(2)
+    q = torch.rand(2, 300, 3, generator=g) + torch.tensor([0, 0, 1.0])
+    p = -q / 2  # a mirrored prediction: the unconstrained fit has s = -2
+    p[..., 2] = 1 + 0.1 * torch.rand(2, 300, generator=g)
+    s, _ = fit_scale_zshift(p, q, torch.ones(2, 300, dtype=torch.bool))
+    assert (s > 0).all()
+
+
 def test_moge_loss_zero_for_perfect_prediction_and_counts_mask_errors():
     g = torch.Generator().manual_seed(1)
     gt = torch.rand(2, 6, 6, 3, generator=g) + torch.tensor([0, 0, 2.0])

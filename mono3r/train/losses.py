@@ -82,7 +82,8 @@ def fit_scale_zshift(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Scale ``s (B,)`` and z-shift ``t (B,)`` minimising ``sum |s p + t e_z - q|² / z_q``, fitted on
     the ``keep`` fraction of valid pixels nearest the current fit, ``rounds`` times from a
-    median start (a truncated, outlier-robust fit in the spirit of MoGe's ROE solver).
+    median start (a truncated, outlier-robust fit in the spirit of MoGe's ROE solver); the scale
+    is kept positive (a mirrored fit is refused).
 
     ``pred, gt (B, N, 3)`` camera-frame points, ``valid (B, N)`` bool. The fit is a constant of
     the loss (no gradient through it), as in MoGe.
@@ -93,7 +94,7 @@ def fit_scale_zshift(
     nan = torch.full_like(inv_z, float("nan"))
     pxy, qxy = pred[..., :2], gt[..., :2]
     ratio = (pxy * qxy).sum(-1) / (pxy * pxy).sum(-1).clamp_min(1e-12)
-    s = torch.where(valid, ratio, nan).nanmedian(1).values.nan_to_num(1.0)
+    s = s0 = torch.where(valid, ratio, nan).nanmedian(1).values.nan_to_num(1.0)
     t = torch.where(valid, gt[..., 2] - s[:, None] * pred[..., 2], nan).nanmedian(1).values.nan_to_num(0.0)
     w = valid.double() * inv_z
     for _ in range(rounds):
@@ -114,6 +115,15 @@ def fit_scale_zshift(
         det = (a11 * sw - a12 * a12).clamp_min(1e-18)
         s = (b1 * sw - a12 * b2) / det
         t = (a11 * b2 - a12 * b1) / det
+    # A scale <= 0 mirrors the prediction; in training from scratch that is a trap (measured:
+    # x learnt mirrored, z inverted, stuck at a relative error of 1.1). Keep the orientation:
+    # a non-positive fit falls back to the robust start's |scale|, the shift refitted for it.
+    bad = s <= 0
+    if bad.any():
+        s = torch.where(bad, s0.abs().clamp_min(1e-6), s)
+        wz = w.sum(1).clamp_min(1e-12)
+        t_pos = (w * (gt[..., 2] - s[:, None] * pred[..., 2])).sum(1) / wz
+        t = torch.where(bad, t_pos, t)
     return s.float(), t.float()
 
 
