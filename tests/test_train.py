@@ -227,13 +227,14 @@ def test_moge_loss_zero_for_perfect_prediction_and_counts_mask_errors():
     pred = gt * 0.5 - torch.tensor([0, 0, 0.3])  # affine: scale and z-shift only
     res = moge_loss(pred, valid.float(), gt, valid)
     assert res.points.item() < 1e-5 and res.mask.item() == 0.0
-    # the gauge term pulls the free global scale towards mean log z = 0, and only that
-    pred_g = pred.clone().requires_grad_(True)
-    moge_loss(pred_g, valid.float(), gt, valid).total.backward()
-    step = pred_g - 0.1 * pred_g.grad
-    again = moge_loss(step.detach(), valid.float(), gt, valid)
-    assert abs(torch.log(step[..., 2]).mean()) < abs(torch.log(pred[..., 2]).mean())
-    assert again.points.item() < 0.05
+    # the points term gives no push along the free scale; the gauge term pulls it towards
+    # mean log z = 0
+    far = (pred * 20).requires_grad_(True)
+    res = moge_loss(far, valid.float(), gt, valid)
+    (g_points,) = torch.autograd.grad(res.points, far, retain_graph=True)
+    assert (g_points * far).sum().abs().item() < 1e-4  # derivative along scaling
+    (g_total,) = torch.autograd.grad(res.total, far)
+    assert (g_total * far).sum().item() > 0.01  # descent shrinks the too-large scale
     wrong = moge_loss(pred, 1 - valid.float(), gt, valid)
     assert wrong.mask.item() == pytest.approx(1.0)
     shifted = pred.clone()

@@ -76,7 +76,18 @@ def mono3r_loss(out, gt1, gt2, valid1, valid2, alpha: float = 0.2, gamma: float 
 
 
 # ---------------------------------------------------------------------- monocular (MoGe) objective
-@torch.no_grad()
+def _solve_scale_zshift(pred: torch.Tensor, gt: torch.Tensor, w: torch.Tensor):
+    """Weighted least squares for ``s, t`` in ``s p + t e_z ≈ q`` (x, y constrain ``s`` only)."""
+    sw = w.sum(1).clamp_min(1e-12)
+    pz, qz = pred[..., 2], gt[..., 2]
+    a11 = (w * (pred * pred).sum(-1)).sum(1)
+    a12 = (w * pz).sum(1)
+    b1 = (w * (pred * gt).sum(-1)).sum(1)
+    b2 = (w * qz).sum(1)
+    det = (a11 * sw - a12 * a12).clamp_min(1e-18)
+    return (b1 * sw - a12 * b2) / det, (a11 * b2 - a12 * b1) / det
+
+
 def fit_scale_zshift(
     pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, rounds: int = 3, keep: float = 0.9
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -85,45 +96,40 @@ def fit_scale_zshift(
     median start (a truncated, outlier-robust fit in the spirit of MoGe's ROE solver); the scale
     is kept positive (a mirrored fit is refused).
 
-    ``pred, gt (B, N, 3)`` camera-frame points, ``valid (B, N)`` bool. The fit is a constant of
-    the loss (no gradient through it), as in MoGe.
+    ``pred, gt (B, N, 3)`` camera-frame points, ``valid (B, N)`` bool. Which pixels are kept is
+    decided without gradient; the final solve is differentiable in ``pred``, so ``s p + t e_z``
+    does not change when ``pred`` is scaled or z-shifted and a loss on it gives the network no
+    push along those free directions. (With ``s, t`` held constant instead, an L1 loss drifts
+    the prediction's scale without bound: measured, mean log z at -4.6 by step 100.)
     """
     pred, gt = pred.double(), gt.double()
     inv_z = 1 / gt[..., 2].clamp_min(1e-6)
-    # Robust start: x, y carry the scale alone (median ratio), z then gives the shift (median).
-    nan = torch.full_like(inv_z, float("nan"))
-    pxy, qxy = pred[..., :2], gt[..., :2]
-    ratio = (pxy * qxy).sum(-1) / (pxy * pxy).sum(-1).clamp_min(1e-12)
-    s = s0 = torch.where(valid, ratio, nan).nanmedian(1).values.nan_to_num(1.0)
-    t = torch.where(valid, gt[..., 2] - s[:, None] * pred[..., 2], nan).nanmedian(1).values.nan_to_num(0.0)
-    w = valid.double() * inv_z
-    for _ in range(rounds):
-        # Keep the `keep` fraction of valid pixels nearest the current fit, then refit.
-        shift = torch.stack([torch.zeros_like(t), torch.zeros_like(t), t], -1)[:, None]
-        res = (s[:, None, None] * pred + shift - gt).norm(dim=-1) * inv_z
-        res = torch.where(valid, res, torch.full_like(res, float("inf")))
-        n_keep = (valid.sum(1).double() * keep).clamp_min(1).long()
-        thresh = torch.sort(res, dim=1).values.gather(1, (n_keep - 1)[:, None])
-        w = torch.where(res <= thresh, valid.double() * inv_z, torch.zeros_like(w))
-        # Normal equations of the 2-unknown weighted least squares: x,y constrain s only; z both.
-        sw = w.sum(1).clamp_min(1e-12)
-        pz, qz = pred[..., 2], gt[..., 2]
-        a11 = (w * (pred * pred).sum(-1)).sum(1)
-        a12 = (w * pz).sum(1)
-        b1 = (w * (pred * gt).sum(-1)).sum(1)
-        b2 = (w * qz).sum(1)
-        det = (a11 * sw - a12 * a12).clamp_min(1e-18)
-        s = (b1 * sw - a12 * b2) / det
-        t = (a11 * b2 - a12 * b1) / det
+    with torch.no_grad():
+        p = pred.detach()
+        # Robust start: x, y carry the scale alone (median ratio), z then gives the shift (median).
+        nan = torch.full_like(inv_z, float("nan"))
+        ratio = (p[..., :2] * gt[..., :2]).sum(-1) / (p[..., :2] * p[..., :2]).sum(-1).clamp_min(1e-12)
+        s = s0 = torch.where(valid, ratio, nan).nanmedian(1).values.nan_to_num(1.0)
+        t = torch.where(valid, gt[..., 2] - s[:, None] * p[..., 2], nan).nanmedian(1).values.nan_to_num(0.0)
+        for r in range(rounds):
+            # Keep the `keep` fraction of valid pixels nearest the current fit, then refit.
+            shift = torch.stack([torch.zeros_like(t), torch.zeros_like(t), t], -1)[:, None]
+            res = (s[:, None, None] * p + shift - gt).norm(dim=-1) * inv_z
+            res = torch.where(valid, res, torch.full_like(res, float("inf")))
+            n_keep = (valid.sum(1).double() * keep).clamp_min(1).long()
+            thresh = torch.sort(res, dim=1).values.gather(1, (n_keep - 1)[:, None])
+            w = torch.where(res <= thresh, valid.double() * inv_z, torch.zeros_like(inv_z))
+            if r < rounds - 1:
+                s, t = _solve_scale_zshift(p, gt, w)
+    s, t = _solve_scale_zshift(pred, gt, w)
     # A scale <= 0 mirrors the prediction; in training from scratch that is a trap (measured:
     # x learnt mirrored, z inverted, stuck at a relative error of 1.1). Keep the orientation:
     # a non-positive fit falls back to the robust start's |scale|, the shift refitted for it.
-    bad = s <= 0
+    bad = s.detach() <= 0
     if bad.any():
-        s = torch.where(bad, s0.abs().clamp_min(1e-6), s)
-        wz = w.sum(1).clamp_min(1e-12)
-        t_pos = (w * (gt[..., 2] - s[:, None] * pred[..., 2])).sum(1) / wz
-        t = torch.where(bad, t_pos, t)
+        s_pos = torch.where(bad, s0.abs().clamp_min(1e-6), s)
+        t_pos = (w * (gt[..., 2] - s_pos[:, None] * pred[..., 2])).sum(1) / w.sum(1).clamp_min(1e-12)
+        s, t = s_pos, torch.where(bad, t_pos, t)
     return s.float(), t.float()
 
 
