@@ -191,7 +191,10 @@ def test_training_freezes_what_the_paper_freezes(model):
     names = {n for n, p in model.named_parameters() if p.requires_grad}
     assert all(not p.requires_grad for p in model.monocular.parameters())
     assert any(n.startswith("refiner.") for n in names)
-    assert "pairwise.dec_blocks.9.mlp.fc1.weight" in names and "pairwise.dec_blocks.7.mlp.fc1.weight" not in names
+    n = len(model.pairwise.dec_blocks)
+    for view in ("dec_blocks", "dec_blocks2"):  # exactly the last two blocks of each view (the paper's)
+        trained = {k for k in range(n) if f"pairwise.{view}.{k}.mlp.fc1.weight" in names}
+        assert trained == {n - 2, n - 1}, (view, trained)
     assert not any(n.startswith("pairwise.enc_blocks") for n in names)
     assert len(params) == len(names)
     model.train()

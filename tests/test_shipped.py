@@ -171,3 +171,18 @@ def test_moge_backbone_of_unlisted_size_loads(tmp_path):
         MoGeV1(encoder="dinov2_vitx14")
     with pytest.raises(ValueError, match="num_heads"):
         MoGeV1(encoder="x", encoder_dims={"embed_dim": 48, "depth": 2, "num_heads": 5})
+
+
+def test_the_shipped_files_load_and_fit_the_budget():
+    """The committed weights themselves (not a stand-in): all parts load, 224 px, <= 40 MB."""
+    files = {name: registry.WEIGHTS_DIR / f for name, f in registry.SHIPPED.items()}
+    missing = [str(f) for f in files.values() if not f.is_file()]
+    assert not missing, f"shipped weights missing from the package: {missing}"
+    assert files["mono3r-mini"].stat().st_size <= 40e6
+    model = Mono3R.pretrained()
+    assert not model.refiner.is_identity() and max(model.pairwise.cfg.img_size) == 224
+    baseline = load_pairwise("dust3r-mini")
+    assert baseline.cfg == model.pairwise.cfg
+    differs = [k for k, v in baseline.state_dict().items() if not torch.equal(v, model.pairwise.state_dict()[k])]
+    frozen = ("enc_", "patch_embed", "decoder_embed", *(f"dec_blocks{v}.{k}." for v in ("", "2") for k in (0, 1)))
+    assert differs and not [k for k in differs if k.startswith(frozen)]  # both fine-tuned from one pretraining
