@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -27,8 +28,10 @@ def _cmd_reconstruct(args) -> int:
 
     from .checkpoints.registry import DEFAULT_MODEL
     from .io.export import export_all
+    from .io.outdir import check_out, output_folder
     from .multiview import reconstruct
 
+    check_out(args.out, args.overwrite)  # before minutes of work; again under the lock
     t0 = time.perf_counter()
     if args.checkpoint is None:
         print(f"model: {DEFAULT_MODEL} (the shipped default, trained on synthetic scenes; docs/model_card.md)")
@@ -50,7 +53,8 @@ def _cmd_reconstruct(args) -> int:
         progress=not args.quiet,
     )
     t1 = time.perf_counter()
-    files = export_all(scene, args.out)
+    with output_folder(args.out, args.overwrite) as tmp:
+        files = {k: Path(args.out) / p.relative_to(tmp) for k, p in export_all(scene, tmp).items()}
     t2 = time.perf_counter()
     info = scene.info
     print(
@@ -110,19 +114,23 @@ def _cmd_synth(args) -> int:
 
     from .data.dataset import write_dataset
     from .data.splits import check_seeds
+    from .io.outdir import check_out, output_folder
 
     check_seeds(args.split, args.seed, args.scenes)
+    check_out(args.out, args.overwrite)
     t0 = time.perf_counter()
-    index = write_dataset(
-        args.out,
-        scenes=args.scenes,
-        views=args.views,
-        kind=args.kind,
-        seed=args.seed,
-        size=(args.height, args.width),
-        progress=not args.quiet,
-        vary_difficulty=args.vary_difficulty,
-    )
+    with output_folder(args.out, args.overwrite) as tmp:
+        index = write_dataset(
+            tmp,
+            scenes=args.scenes,
+            views=args.views,
+            kind=args.kind,
+            seed=args.seed,
+            size=(args.height, args.width),
+            progress=not args.quiet,
+            vary_difficulty=args.vary_difficulty,
+        )
+        index = Path(args.out) / index.relative_to(tmp)
     dt = time.perf_counter() - t0
     n = args.scenes * args.views
     print(
@@ -133,25 +141,28 @@ def _cmd_synth(args) -> int:
 
 def _cmd_eval(args) -> int:
     from .eval.runner import evaluate
+    from .io.outdir import folder_lock
     from .models.cpu_inference import optimize_for_cpu_inference_
     from .multiview.reconstruct import load_model
 
     model = load_model(args.checkpoint, args.mono)
     optimize_for_cpu_inference_(model)  # evaluation runs on CPU
-    summary = evaluate(
-        args.benchmark,
-        args.root,
-        model,
-        args.out,
-        baseline=None if args.baseline == "none" else args.baseline,
-        n_frames=args.frames,
-        seed=args.seed,
-        size=args.size,
-        iters=args.iters,
-        max_sequences=args.max_sequences,
-        progress=not args.quiet,
-        pose=args.pose,
-    )
+    # An eval folder is resumable on purpose (finished sequences are kept): locked, not swapped.
+    with folder_lock(args.out):
+        summary = evaluate(
+            args.benchmark,
+            args.root,
+            model,
+            args.out,
+            baseline=None if args.baseline == "none" else args.baseline,
+            n_frames=args.frames,
+            seed=args.seed,
+            size=args.size,
+            iters=args.iters,
+            max_sequences=args.max_sequences,
+            progress=not args.quiet,
+            pose=args.pose,
+        )
     print((Path(args.out) / "summary.md").read_text())
     print(f"total {summary['total_time_s']:.1f} s; per-sequence results in {args.out}")
     return 0
@@ -225,7 +236,11 @@ def _cmd_train(args) -> int:
         precision=args.precision,
         num_workers=args.workers,
     )
-    result = train(task, data, cfg, resume=not args.no_resume, progress=not args.quiet)
+    from .io.outdir import folder_lock
+
+    # A run folder is resumable on purpose: locked against a second run, not swapped.
+    with folder_lock(args.out) if int(os.environ.get("RANK", "0")) == 0 else contextlib.nullcontext():
+        result = train(task, data, cfg, resume=not args.no_resume, progress=not args.quiet)
     h = result["history"]
     if int(os.environ.get("RANK", "0")) == 0:
         first = f"loss {h[0]['loss']:.4f} -> {h[-1]['loss']:.4f}; " if h else ""
@@ -313,7 +328,8 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument(
         "--mono", help="MoGe model.pt to pair with a DUSt3R checkpoint (its refiner is untrained: the identity)"
     )
-    rec.add_argument("--out", required=True, help="output folder")
+    rec.add_argument("--out", required=True, help="output folder (written whole when done, or not at all)")
+    rec.add_argument("--overwrite", action="store_true", help="replace a non-empty --out (whole, not file by file)")
     rec.add_argument("--graph", default="complete", help="complete | swin-K | logwin-K | oneref-I (default complete)")
     rec.add_argument(
         "--size", type=int, help="224 or 512; default: the size the checkpoint was trained at (512 for .pth / HF)"
@@ -349,7 +365,8 @@ def build_parser() -> argparse.ArgumentParser:
     rec.set_defaults(func=_cmd_reconstruct)
 
     syn = sub.add_parser("synth", help="render a synthetic dataset with exact ground truth")
-    syn.add_argument("--out", required=True, help="output folder")
+    syn.add_argument("--out", required=True, help="output folder (written whole when done, or not at all)")
+    syn.add_argument("--overwrite", action="store_true", help="replace a non-empty --out (whole)")
     syn.add_argument("--scenes", type=int, default=10, help="number of scenes (default 10)")
     syn.add_argument("--views", type=int, default=8, help="views per scene (default 8)")
     syn.add_argument(
@@ -456,9 +473,15 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     parser.add_argument("--debug", action="store_true", help="show the full traceback of an unexpected error")
+    parser.add_argument(
+        "--allow-nonfinite", action="store_true", help="load checkpoints with NaN/inf weights (for forensics)"
+    )
     args = parser.parse_args(argv)
     try:
-        return args.func(args)
+        from .checkpoints.state_dict import allow_nonfinite_weights
+
+        with allow_nonfinite_weights(args.allow_nonfinite):
+            return args.func(args)
     except (ValueError, OSError, MemoryError) as e:
         # Our loaders raise ValueError subclasses whose message names the file and the problem.
         if args.debug:

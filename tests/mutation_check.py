@@ -3,8 +3,10 @@
     python tests/mutation_check.py [--only NAME ...]
 
 Each mutation is a one-line change to a copy of the repository; the default test files that
-guard that wiring are run against the copy. A mutation is *caught* when they fail. Prints one
-line per mutation and a summary; exits 1 if any survives.
+guard that wiring are run against the copy (they are part of the default run, so what they
+catch the default run catches). An unmutated copy is run first and must pass. A mutation is
+*caught* only when tests fail. Prints one line per mutation and a summary; exits 1 if any
+survives or errors.
 """
 
 from __future__ import annotations
@@ -90,18 +92,24 @@ MUTATIONS = {
 }
 
 
-def run(name: str, mutation: tuple[str, str, str], workdir: Path) -> tuple[bool, float]:
-    file, old, new = mutation
+def run(name: str, mutation: tuple[str, str, str] | None, workdir: Path) -> tuple[str, float]:
+    """Apply one mutation (``None``: none) to a fresh copy and run the guarding tests there.
+
+    Returns ``("caught" | "SURVIVED" | "ERROR", seconds)``. Only failing *tests* count as a
+    catch: a collection error or crash is reported as ERROR, since it says nothing about
+    whether a test guards the wire.
+    """
     copy = workdir / "repo"
     if copy.exists():
         shutil.rmtree(copy)
     shutil.copytree(REPO, copy, ignore=shutil.ignore_patterns(".git", ".venv", "__pycache__", "*.egg-info", "out"))
-    src = copy / file
-    text = src.read_text()
-    if text.count(old) != 1:
-        raise SystemExit(f"{name}: {old!r} occurs {text.count(old)} times in {file} (update this script)")
-    src.write_text(text.replace(old, new))
-    (copy.parent / "shared").exists() or (copy.parent / "shared").symlink_to(REPO.parent / "shared")
+    if mutation is not None:
+        file, old, new = mutation
+        src = copy / file
+        text = src.read_text()
+        if text.count(old) != 1:
+            raise SystemExit(f"{name}: {old!r} occurs {text.count(old)} times in {file} (update this script)")
+        src.write_text(text.replace(old, new))
     t0 = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *TESTS],
@@ -110,7 +118,14 @@ def run(name: str, mutation: tuple[str, str, str], workdir: Path) -> tuple[bool,
         capture_output=True,
         text=True,
     )
-    return proc.returncode != 0, time.perf_counter() - t0
+    dt = time.perf_counter() - t0
+    tail = proc.stdout.strip().splitlines()[-1:] or [""]
+    if proc.returncode == 0:
+        return "SURVIVED", dt
+    if proc.returncode == 1 and " failed" in tail[0]:
+        return "caught", dt
+    print(proc.stdout[-3000:], proc.stderr[-3000:], sep="\n", file=sys.stderr)
+    return "ERROR", dt
 
 
 def main() -> int:
@@ -118,15 +133,20 @@ def main() -> int:
     p.add_argument("--only", nargs="*", help="substrings of mutation names to run")
     a = p.parse_args()
     todo = {k: v for k, v in MUTATIONS.items() if not a.only or any(s in k for s in a.only)}
-    survived = []
+    results: dict[str, str] = {}
     with tempfile.TemporaryDirectory() as d:
+        # The unmutated copy must pass, or a "catch" below would mean nothing.
+        status, dt = run("baseline", None, Path(d))
+        print(f"baseline {dt:6.1f} s  unmutated copy: {'passes' if status == 'SURVIVED' else status}", flush=True)
+        if status != "SURVIVED":
+            return 2
         for name, m in todo.items():
-            caught, dt = run(name, m, Path(d))
-            print(f"{'caught  ' if caught else 'SURVIVED'} {dt:6.1f} s  {name}", flush=True)
-            if not caught:
-                survived.append(name)
-    print(f"{len(todo) - len(survived)} of {len(todo)} mutations caught")
-    return 1 if survived else 0
+            status, dt = run(name, m, Path(d))
+            results[name] = status
+            print(f"{status:8s} {dt:6.1f} s  {name}", flush=True)
+    caught = sum(s == "caught" for s in results.values())
+    print(f"{caught} of {len(todo)} mutations caught")
+    return 0 if caught == len(todo) else 1
 
 
 if __name__ == "__main__":

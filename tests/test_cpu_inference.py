@@ -15,6 +15,7 @@ from mono3r.models import Mono3R
 from mono3r.models.cpu_inference import (
     PackedLinear,
     WinogradConv2d,
+    bf16_packing_available,
     cpu_packing_available,
     optimize_for_cpu_inference_,
 )
@@ -40,6 +41,14 @@ def test_packed_linear_bf16_equals_linear():
     torch.manual_seed(0)
     lin = nn.Linear(128, 256).to(torch.bfloat16)
     x = torch.randn(2, 40, 128).to(torch.bfloat16)
+    if not bf16_packing_available():
+        # An AVX2-only CPU: packing is refused by name, and the converter leaves bf16 linears alone.
+        with pytest.raises(RuntimeError, match="no oneDNN bfloat16 GEMM"):
+            PackedLinear(lin)
+        seq = nn.Sequential(nn.Linear(256, 256).to(torch.bfloat16), nn.Linear(256, 256))
+        assert optimize_for_cpu_inference_(seq, min_features=1) == (1 if cpu_packing_available() else 0)
+        assert type(seq[0]) is nn.Linear
+        return
     with torch.inference_mode():
         out = PackedLinear(lin)(x)
         ref = F.linear(x.float(), lin.weight.float(), lin.bias.float())

@@ -7,7 +7,7 @@ import weakref
 
 import pytest
 import torch
-from conftest import parity_file, tiny_checkpoints
+from conftest import assert_close_rel, parity_file, tiny_checkpoints
 
 from mono3r.checkpoints import load_monocular, load_pairwise
 from mono3r.checkpoints.mono3r import load_mono3r_part
@@ -33,8 +33,10 @@ def mono3r_file(tmp_path_factory):
 
 
 def _same(a, b):
+    # The parity criterion (max|a - b| <= 1e-5 max|b|): per-element tolerances fail on CPUs whose
+    # GEMM kernels sum in another order (AVX2 EPYC: 2.3e-6 where |b| ~ 2).
     for k in ("pts1", "pts2", "conf1", "conf2"):
-        torch.testing.assert_close(getattr(a, k), getattr(b, k), rtol=1e-5, atol=1e-6)
+        assert_close_rel(getattr(a, k), getattr(b, k), 1e-5, k)
 
 
 def test_staged_mono3r_file_matches_the_whole_model(images, mono3r_file):

@@ -24,19 +24,20 @@ from .errors import CheckpointError, safe_torch_load
 from .model_string import ModelStringError, parse_model_string
 from .registry import resolve_checkpoint
 from .state_dict import load_strict, read_ours, read_safetensors, save_ours
+from .validate import PAIRWISE_FIELDS, check_config, excerpt
 
 # kwargs upstream accepts that have no effect on weights or inference.
 _IGNORED_KWARGS = {"mask_ratio", "norm_layer"}
-_FIELDS = set(PairwiseConfig.__dataclass_fields__)
 
 
-def config_from_kwargs(path, kwargs: dict, state: dict | None = None) -> PairwiseConfig:
-    kwargs = {k: v for k, v in kwargs.items() if k not in _IGNORED_KWARGS}
-    unknown = set(kwargs) - _FIELDS
-    if unknown:
-        raise CheckpointError(path, f"unknown model arguments: {sorted(unknown)}")
+def config_from_kwargs(path, kwargs: dict, state: dict | None = None, what: str = "model config") -> PairwiseConfig:
+    """A :class:`PairwiseConfig` from untrusted keyword arguments (a model string, ``config.json``
+    or our header), every field type- and range-checked first (:data:`PAIRWISE_FIELDS`)."""
+    check_config(path, kwargs, PAIRWISE_FIELDS, what)
     norm = {}
     for k, v in kwargs.items():
+        if k in _IGNORED_KWARGS:
+            continue
         if isinstance(v, list):
             v = tuple(v)
         if k in ("depth_mode", "conf_mode"):
@@ -92,7 +93,9 @@ def read_official_pth(path, ckpt: dict | None = None) -> tuple[PairwiseConfig, d
         raise CheckpointError(path, str(e)) from None
     kwargs.update(landscape_only=False, patch_embed_cls="PatchEmbedDust3R")
     state = ckpt["model"]
-    return config_from_kwargs(path, kwargs, state), state
+    if not isinstance(state, dict):
+        raise CheckpointError(path, f"'model' is a {type(state).__name__}, expected a dict of tensors")
+    return config_from_kwargs(path, kwargs, state, "model string"), state
 
 
 def read_hf_folder(path) -> tuple[PairwiseConfig, dict]:
@@ -101,12 +104,14 @@ def read_hf_folder(path) -> tuple[PairwiseConfig, dict]:
     for f in (cfg_file, weights):
         if not f.is_file():
             raise CheckpointError(path, f"Hugging Face folder lacks {f.name}")
+    if cfg_file.stat().st_size > 1_000_000:
+        raise CheckpointError(cfg_file, f"{cfg_file.stat().st_size} bytes, expected a config.json under 1 MB")
     try:
         kwargs = json.loads(cfg_file.read_text())  # accepts the Infinity tokens the hub mixin writes
-    except json.JSONDecodeError as e:
-        raise CheckpointError(cfg_file, f"invalid JSON: {e}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+        raise CheckpointError(cfg_file, f"invalid JSON: {excerpt(str(e))}") from None
     state, _ = read_safetensors(weights)
-    return config_from_kwargs(cfg_file, kwargs, state), state
+    return config_from_kwargs(cfg_file, kwargs, state, "config.json"), state
 
 
 def detect_format(path) -> str:

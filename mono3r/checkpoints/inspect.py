@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 from .dust3r import build_pairwise, config_from_kwargs, detect_format, read_hf_folder, read_official_pth
 from .errors import CheckpointError, safe_torch_load
-from .moge import build_monocular, read_moge_pt
+from .moge import build_monocular, checked_model_config, read_moge_pt
 from .state_dict import ours_recipe, read_ours
 
 
@@ -75,7 +75,11 @@ def _describe_ours(path) -> CheckpointInfo:
     if kind == "pairwise":
         return _describe_pairwise(fmt_name, build_pairwise(path, config_from_kwargs(path, config), state))
     if kind == "monocular":
-        return _describe_monocular(fmt_name, build_monocular(path, config["version"], config["model_config"], state))
+        if not isinstance(config, dict):
+            raise CheckpointError(path, "malformed monocular header: expected {version, model_config}")
+        version = config.get("version")
+        mono_cfg = checked_model_config(path, version, config.get("model_config"))
+        return _describe_monocular(fmt_name, build_monocular(path, version, mono_cfg, state))
     if kind == "mono3r":
         from .mono3r import load_mono3r
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 import ast
 import math
 
+from .validate import MODEL_STRING_MAX_CHARS, MODEL_STRING_MAX_NESTING, excerpt
+
 MODEL_CLASS = "AsymmetricCroCo3DStereo"
 
 
@@ -16,39 +18,64 @@ class ModelStringError(ValueError):
     pass
 
 
-def _literal(node: ast.AST, text: str):
+def _literal(node: ast.AST, text: str, key: str):
     if isinstance(node, ast.Constant) and isinstance(node.value, (str, int, float, bool)):
         return node.value
     if isinstance(node, ast.Tuple):
-        return tuple(_literal(e, text) for e in node.elts)
+        return tuple(_literal(e, text, key) for e in node.elts)
     if isinstance(node, ast.List):
-        return [_literal(e, text) for e in node.elts]
+        return [_literal(e, text, key) for e in node.elts]
     if isinstance(node, ast.Name) and node.id == "inf":
         return math.inf
     if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub):
-        value = _literal(node.operand, text)
+        value = _literal(node.operand, text, key)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ModelStringError(f"cannot negate {value!r} in model string {text!r}")
+            raise ModelStringError(f"cannot negate {excerpt(value)} in model string {excerpt(text)}")
         return -value
     raise ModelStringError(
-        f"model string {text!r}: only literal keyword values are allowed, found {ast.dump(node)[:80]}"
+        f"model string {excerpt(text)}: key {excerpt(key)}: only literal values are allowed, "
+        f"found {excerpt(ast.dump(node))}"
     )
 
 
 def parse_model_string(text: str) -> tuple[str, dict]:
-    """Return ``(class_name, kwargs)``. Leading/trailing whitespace is ignored."""
+    """Return ``(class_name, kwargs)``. Leading/trailing whitespace is ignored.
+
+    The text is bounded before it is parsed (:data:`MODEL_STRING_MAX_CHARS` characters,
+    :data:`MODEL_STRING_MAX_NESTING` levels of brackets), so a hostile string can neither
+    exhaust memory nor Python's recursion limit."""
+    if not isinstance(text, str):
+        raise ModelStringError(f"the model string is a {type(text).__name__}, expected text")
+    if len(text) > MODEL_STRING_MAX_CHARS:
+        raise ModelStringError(
+            f"model string of {len(text)} characters, expected at most {MODEL_STRING_MAX_CHARS}: {excerpt(text)}"
+        )
+    depth = deepest = 0
+    for ch in text:
+        if ch in "([{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in ")]}":
+            depth -= 1
+    if deepest > MODEL_STRING_MAX_NESTING:
+        raise ModelStringError(
+            f"model string nests brackets {deepest} deep, expected at most {MODEL_STRING_MAX_NESTING}: {excerpt(text)}"
+        )
     try:
         tree = ast.parse(text.strip(), mode="eval")
-    except SyntaxError as e:
-        raise ModelStringError(f"model string {text!r} is not a Python call expression: {e.msg}") from None
+    except (SyntaxError, ValueError) as e:
+        msg = getattr(e, "msg", str(e))
+        raise ModelStringError(f"model string {excerpt(text)} is not a Python call expression: {msg}") from None
     call = tree.body
     if not isinstance(call, ast.Call) or not isinstance(call.func, ast.Name):
-        raise ModelStringError(f"model string {text!r}: expected NAME(key=value, ...)")
+        raise ModelStringError(f"model string {excerpt(text)}: expected NAME(key=value, ...)")
     if call.args or any(k.arg is None for k in call.keywords):
-        raise ModelStringError(f"model string {text!r}: only keyword arguments are allowed")
+        raise ModelStringError(f"model string {excerpt(text)}: only keyword arguments are allowed")
     if call.func.id != MODEL_CLASS:
-        raise ModelStringError(f"model string {text!r}: unknown model class {call.func.id!r}, expected {MODEL_CLASS}")
-    return call.func.id, {k.arg: _literal(k.value, text) for k in call.keywords}
+        raise ModelStringError(
+            f"model string {excerpt(text)}: unknown model class {excerpt(call.func.id)}, expected {MODEL_CLASS}"
+        )
+    return call.func.id, {k.arg: _literal(k.value, text, k.arg) for k in call.keywords}
 
 
 def upstream_rewrite(text: str) -> str:

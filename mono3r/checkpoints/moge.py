@@ -18,6 +18,7 @@ from ..models.monocular import MoGeV1, MoGeV2
 from .errors import CheckpointError, safe_torch_load
 from .registry import resolve_checkpoint
 from .state_dict import load_strict, read_ours, save_ours
+from .validate import MOGE_V1_FIELDS, MOGE_V2_FIELDS, check_config, excerpt
 
 _LEGACY_IGNORED = {"output_mask", "split_head"}
 
@@ -34,6 +35,15 @@ def moge_version(path, config: dict, state: dict) -> int:
     raise CheckpointError(path, "cannot tell MoGe v1 from v2: no 'encoder' in model_config and no backbone keys")
 
 
+def checked_model_config(path, version, config) -> dict:
+    """A MoGe ``model_config`` (from ``model.pt``, our header or a Mono3R file), type- and
+    range-checked (:data:`MOGE_V1_FIELDS` / :data:`MOGE_V2_FIELDS`), then translated."""
+    if version not in (1, 2) or isinstance(version, bool):
+        raise CheckpointError(path, f"MoGe version = {excerpt(version)}: expected 1 or 2")
+    check_config(path, config, MOGE_V1_FIELDS if version == 1 else MOGE_V2_FIELDS, f"MoGe v{version} model_config")
+    return translate_config(path, version, config)
+
+
 def translate_config(path, version: int, config: dict) -> dict:
     cfg = dict(config)
     if version == 1 and "trained_area_range" in cfg:
@@ -46,7 +56,8 @@ def translate_config(path, version: int, config: dict) -> dict:
     for k in ignored:
         cfg.pop(k)
     if unknown:
-        warnings.warn(f"{path}: ignoring unknown MoGe v{version} config keys {sorted(unknown)}", stacklevel=3)
+        names = ", ".join(excerpt(k, 30) for k in sorted(unknown)[:8])
+        warnings.warn(f"{path}: ignoring unknown MoGe v{version} config keys {names}", stacklevel=3)
         for k in unknown:
             cfg.pop(k)
     return cfg
@@ -73,7 +84,7 @@ def read_moge_pt(path, ckpt: dict | None = None) -> tuple[int, dict, dict]:
     if not isinstance(config, dict) or not isinstance(state, dict):
         raise CheckpointError(path, "'model_config' and 'model' must both be dicts")
     version = moge_version(path, config, state)
-    return version, translate_config(path, version, config), state
+    return version, checked_model_config(path, version, config), state
 
 
 def load_monocular(path, device: str | torch.device = "cpu", model_kwargs: dict | None = None) -> MoGeV1 | MoGeV2:
@@ -85,7 +96,10 @@ def load_monocular(path, device: str | torch.device = "cpu", model_kwargs: dict 
         kind, info, state = read_ours(path)
         if kind != "monocular":
             raise CheckpointError(path, f"this file holds a {kind!r} model, not a monocular network")
-        version, config = info["version"], info["model_config"]
+        if not isinstance(info, dict):
+            raise CheckpointError(path, "malformed monocular header: expected {version, model_config}")
+        version = info.get("version")
+        config = checked_model_config(path, version, info.get("model_config"))
     config.update(model_kwargs or {})
     return build_monocular(path, version, config, state).to(device)
 

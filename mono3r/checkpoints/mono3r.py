@@ -13,7 +13,9 @@ from ..models.pairwise import PairwiseNet
 from ..models.refine import Refiner, RefinerConfig
 from .dust3r import config_from_kwargs
 from .errors import CheckpointError
+from .moge import checked_model_config
 from .state_dict import load_strict, read_ours, save_ours
+from .validate import REFINER_FIELDS, check_config
 
 
 def save_mono3r(model: Mono3R, path, recipe: dict | None = None, dtype: torch.dtype | None = None) -> Path:
@@ -29,14 +31,15 @@ PARTS = ("pairwise", "monocular", "refiner")
 
 
 def _configs(path, config: dict):
-    try:
-        pcfg = config_from_kwargs(path, config["pairwise"])
-        mono = config["monocular"]
-        cls = MoGeV1 if mono["version"] == 1 else MoGeV2
-        rcfg = RefinerConfig(**config["refiner"])
-        return pcfg, (cls, mono["model_config"]), rcfg
-    except (KeyError, TypeError) as e:
-        raise CheckpointError(path, f"malformed Mono3R config: {e}") from None
+    if not isinstance(config, dict) or not all(isinstance(config.get(p), dict) for p in PARTS):
+        raise CheckpointError(path, "malformed Mono3R config: expected objects 'pairwise', 'monocular', 'refiner'")
+    pcfg = config_from_kwargs(path, config["pairwise"], what="pairwise config")
+    mono = config["monocular"]
+    version = mono.get("version")
+    mono_cfg = checked_model_config(path, version, mono.get("model_config"))
+    check_config(path, config["refiner"], REFINER_FIELDS, "refiner config")
+    rcfg = RefinerConfig(**config["refiner"])
+    return pcfg, (MoGeV1 if version == 1 else MoGeV2, mono_cfg), rcfg
 
 
 def load_mono3r_part(path, part: str) -> PairwiseNet | MoGeV1 | MoGeV2 | Refiner:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import json
 import os
 import tempfile
@@ -13,6 +15,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from .errors import CheckpointError
+from .validate import excerpt
 
 OUR_FORMAT_KEY = "mono3r"
 _NO_TENSORS = "\0"  # a prefix no tensor name has: read_safetensors returns the header only
@@ -39,10 +42,50 @@ def _short(keys, n: int = 12) -> str:
     return ", ".join(keys[:n]) + more
 
 
+_ALLOW_NONFINITE: contextvars.ContextVar[bool] = contextvars.ContextVar("allow_nonfinite", default=False)
+
+
+@contextlib.contextmanager
+def allow_nonfinite_weights(allow: bool = True):
+    """Within this context, NaN / inf weights load (for forensics, ``--allow-nonfinite``)
+    instead of being refused by :func:`check_tensors`."""
+    token = _ALLOW_NONFINITE.set(allow)
+    try:
+        yield
+    finally:
+        _ALLOW_NONFINITE.reset(token)
+
+
+def check_tensors(path, state) -> None:
+    """Every entry of a state dict is a real floating-point (or integer buffer) tensor with
+    finite values, checked once at load; the error names the file and the key."""
+    if not isinstance(state, dict):
+        raise CheckpointError(path, f"the weights are a {type(state).__name__}, expected a dict of tensors")
+    allow_nonfinite = _ALLOW_NONFINITE.get()
+    for k, v in state.items():
+        name = excerpt(k)
+        if not isinstance(k, str):
+            raise CheckpointError(path, f"weight key {name} is not a string")
+        if not isinstance(v, torch.Tensor):
+            raise CheckpointError(path, f"weight {name} is a {type(v).__name__}, expected a tensor")
+        if v.is_complex() or v.dtype == torch.bool:
+            raise CheckpointError(path, f"weight {name} has dtype {v.dtype}, expected floating point")
+        if v.is_floating_point() and not allow_nonfinite and v.numel() and not bool(torch.isfinite(v).all()):
+            bad = int((~torch.isfinite(v)).sum())
+            raise CheckpointError(
+                path,
+                f"weight {name} holds {bad} NaN/inf value(s) of {v.numel()} (a corrupt or diverged checkpoint; "
+                "--allow-nonfinite loads it anyway)",
+            )
+
+
 def load_strict(path, model: nn.Module, state: dict[str, torch.Tensor]) -> nn.Module:
     """Load ``state`` into ``model`` (possibly on the meta device) or raise a CheckpointError that
     names the file and every missing, unexpected or mis-shaped key. Aliased tensors may appear
-    under either name; when both appear they must be equal."""
+    under either name; when both appear they must be equal. Entries are checked first
+    (:func:`check_tensors`); integer tensors are accepted only where the model has integer
+    buffers, and floating-point ones are cast to the model's dtype."""
+    check_tensors(path, state)
     state = dict(state)
     aliases = alias_groups(model)
     for alias, canon in aliases.items():
@@ -72,8 +115,10 @@ def load_strict(path, model: nn.Module, state: dict[str, torch.Tensor]) -> nn.Mo
     if problems:
         raise CheckpointError(path, "does not fit the architecture; " + "; ".join(problems))
     for k, v in state.items():
-        if not isinstance(v, torch.Tensor):
-            raise CheckpointError(path, f"entry {k!r} is a {type(v).__name__}, not a tensor")
+        if v.is_floating_point() != expected[k].is_floating_point():
+            raise CheckpointError(
+                path, f"weight {excerpt(k)} has dtype {v.dtype}, expected one like the model's {expected[k].dtype}"
+            )
     ref = expected
     state = {k: (v.to(ref[k].dtype) if v.is_floating_point() else v) for k, v in state.items()}
     model.load_state_dict(state, strict=True, assign=True)

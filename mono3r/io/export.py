@@ -206,14 +206,31 @@ def _save_png(img: PIL.Image.Image, path) -> Path:
     return atomic_write(path, lambda tmp: img.save(tmp, format="PNG"))
 
 
+def unique_stems(names: list[str]) -> list[str]:
+    """One output stem per view, unique even for equal stems (``view.png`` + ``view.jpg`` ->
+    ``view_png``, ``view_jpg``) and for the same file given twice (``a``, ``a_2``). Compared
+    case-insensitively, so the files stay distinct on case-insensitive file systems too."""
+    stems = [Path(n).stem for n in names]
+    names_of: dict[str, set[str]] = {}
+    for n, st in zip(names, stems):
+        names_of.setdefault(st.lower(), set()).add(Path(n).name.lower())
+    stems = [Path(n).name.replace(".", "_") if len(names_of[st.lower()]) > 1 else st for n, st in zip(names, stems)]
+    seen: dict[str, int] = {}
+    out = []
+    for st in stems:
+        k = seen.get(st.lower(), 0) + 1
+        seen[st.lower()] = k
+        out.append(st if k == 1 else f"{st}_{k}")
+    return out
+
+
 def write_depth_maps(scene: Scene, folder) -> Path:
     """Per view: 16-bit depth PNG (``depth = png * scale``), 8-bit confidence PNG, colour
     previews; ``depth.json`` holds each view's scale."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     scales = {}
-    for k, name in enumerate(scene.names):
-        stem = Path(name).stem
+    for k, stem in enumerate(unique_stems(scene.names)):
         d = np.nan_to_num(scene.depth[k], nan=0.0, posinf=0.0, neginf=0.0).clip(min=0)
         scale = float(d.max()) / 65535 if d.max() > 0 else 1.0
         scales[f"{stem}_depth.png"] = scale

@@ -12,6 +12,7 @@ Reproduces DUSt3R's ``load_images`` preprocessing exactly:
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,11 @@ import PIL.ImageOps
 import torch
 
 IMAGE_EXTENSIONS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+
+# Checked from the header, before any pixel is decoded.
+MAX_PIXELS = 100_000_000  # 100 MP: a larger "photo" is a decompression bomb or not a photo
+MAX_ASPECT = 8.0  # long side / short side: beyond it the centre crop keeps almost nothing
+MIN_SIDE = 16  # pixels
 
 
 class ImageLoadError(ValueError):
@@ -60,13 +66,19 @@ def open_rgb(path: str | Path) -> PIL.Image.Image:
     if path.stat().st_size == 0:
         raise ImageLoadError(f"{path}: file is empty, expected an image")
     try:
-        with PIL.Image.open(path) as im:
-            im.load()
-            im = PIL.ImageOps.exif_transpose(im)
-    except (PIL.UnidentifiedImageError, OSError, SyntaxError) as e:
-        raise ImageLoadError(f"{path}: cannot read as an image ({e})") from None
-    if im.width == 0 or im.height == 0:
-        raise ImageLoadError(f"{path}: image has zero size")
+        with warnings.catch_warnings():
+            # PIL's own bomb warning: our header check below is the stricter one.
+            warnings.simplefilter("ignore", PIL.Image.DecompressionBombWarning)
+            with PIL.Image.open(path) as im:
+                check_image_size(path, im.width, im.height)
+                im.load()
+                im = PIL.ImageOps.exif_transpose(im)
+    except PIL.Image.DecompressionBombError as e:
+        raise ImageLoadError(f"{path}: refused as a decompression bomb ({e})") from None
+    except (PIL.UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+        if isinstance(e, ImageLoadError):
+            raise
+        raise ImageLoadError(f"{path}: cannot read as an image ({str(e)[:200]})") from None
     if im.mode in ("I;16", "I;16B", "I;16L", "I"):
         a = np.asarray(im, dtype=np.float64)
         im = PIL.Image.fromarray(np.clip(a / 257.0 + 0.5, 0, 255).astype(np.uint8))
@@ -74,6 +86,25 @@ def open_rgb(path: str | Path) -> PIL.Image.Image:
         a = np.asarray(im, dtype=np.float64)
         im = PIL.Image.fromarray(np.clip(a * 255.0 + 0.5, 0, 255).astype(np.uint8))
     return im.convert("RGB")
+
+
+def check_image_size(path, width: int, height: int) -> None:
+    """Refuse, from the header alone, what is no photo to reconstruct: no pixels, fewer than
+    :data:`MIN_SIDE` on a side, more than :data:`MAX_PIXELS`, or an aspect beyond :data:`MAX_ASPECT`."""
+    if width <= 0 or height <= 0:
+        raise ImageLoadError(f"{path}: image has zero size ({width}x{height})")
+    if width * height > MAX_PIXELS:
+        raise ImageLoadError(
+            f"{path}: {width}x{height} is {width * height / 1e6:.0f} MP, more than the {MAX_PIXELS / 1e6:.0f} MP "
+            "accepted (a decompression bomb, or downscale it first)"
+        )
+    if min(width, height) < MIN_SIDE:
+        raise ImageLoadError(f"{path}: {width}x{height} is below {MIN_SIDE} px on a side, expected a photo")
+    if max(width, height) > MAX_ASPECT * min(width, height):
+        raise ImageLoadError(
+            f"{path}: {width}x{height} has aspect {max(width, height) / min(width, height):.1f}:1, beyond the "
+            f"{MAX_ASPECT:.0f}:1 accepted (crop it first)"
+        )
 
 
 def preprocess_geometry(w: int, h: int, size: int, square_ok: bool = False, patch_size: int = 16):
@@ -137,6 +168,12 @@ def load_images(
     views = []
     for idx, path in enumerate(list_images(inputs)):
         im = open_rgb(path)
+        if min(im.width, im.height) < size / 2:
+            warnings.warn(
+                f"{path}: {im.width}x{im.height} is far below the network size {size}; it is upscaled and the "
+                "result will be blurry",
+                stacklevel=2,
+            )
         out = preprocess(im, size, square_ok, patch_size)
         img = to_tensor(out)
         views.append(

@@ -45,6 +45,12 @@ def cpu_packing_available() -> bool:
     return torch.backends.mkl.is_available() and torch.backends.mkldnn.is_available()
 
 
+def bf16_packing_available() -> bool:
+    """True where oneDNN has a bfloat16 GEMM for this CPU (AVX-512 BW/VL/DQ or AVX-NE-CONVERT);
+    an AVX2-only CPU has none, so its bfloat16 linears stay plain ``nn.Linear``."""
+    return cpu_packing_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
 class InferenceLayer(nn.Module):
     """Base of the converted layers: CPU inference in one dtype, no autograd; neither copied
     nor pickled (their buffers are library-specific layouts of weights they no longer hold)."""
@@ -78,6 +84,10 @@ class PackedLinear(InferenceLayer):
         if w.dtype == torch.float32:
             packed = torch.ops.mkl._mkl_reorder_linear_weight(w, _PACK_ROWS)
         elif w.dtype == torch.bfloat16:
+            if not bf16_packing_available():
+                raise RuntimeError(
+                    "PackedLinear: this CPU has no oneDNN bfloat16 GEMM (needs AVX-512 BW/VL/DQ or AVX-NE-CONVERT)"
+                )
             packed = torch.ops.mkldnn._reorder_linear_weight(w, _PACK_ROWS)
         else:
             raise TypeError(f"PackedLinear supports float32 and bfloat16 weights, got {w.dtype}")
@@ -166,14 +176,15 @@ def optimize_for_cpu_inference_(
     packing to pay). Every float32 3x3 stride-1 conv with at least ``winograd_min_channels``
     input and output channels becomes a :class:`WinogradConv2d` (``0`` disables it); the other conv
     weights become channels-last. Returns the number of replaced layers; where
-    :func:`cpu_packing_available` is false the linear layers stay as they are.
+    :func:`cpu_packing_available` is false the linear layers stay as they are, and so do the
+    bfloat16 ones where :func:`bf16_packing_available` is false.
     """
 
     def packable(c: nn.Module) -> bool:
         return (
             isinstance(c, nn.Linear)
             and c.weight.device.type == "cpu"
-            and c.weight.dtype in (torch.float32, torch.bfloat16)
+            and (c.weight.dtype == torch.float32 or (c.weight.dtype == torch.bfloat16 and bf16_packing_available()))
             and min(c.in_features, c.out_features) >= min_features
         )
 

@@ -30,7 +30,7 @@ from ..geometry import depth_to_points_normalized, intrinsics_from_focal_center,
 from ..geometry.focal import recover_focal_shift
 from .dinov2 import DINOv2
 from .layers.conv import ResidualConvBlock, UpConv
-from .layers.precision import half_precision_matmuls_
+from .layers.precision import half_precision_compute, half_precision_matmuls_
 from .memory import activations_in_heap
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -150,8 +150,10 @@ class MonocularBase(nn.Module):
         aspect = w / h
         if num_tokens is None:
             num_tokens = self.tokens_for_level(resolution_level)
-        with torch.autocast(
-            image.device.type, dtype=autocast_dtype or torch.bfloat16, enabled=autocast_dtype is not None
+        half = autocast_dtype is not None
+        with (
+            torch.autocast(image.device.type, dtype=autocast_dtype or torch.bfloat16, enabled=half),
+            half_precision_compute(image.device, autocast_dtype),
         ):
             out = self.forward(image, num_tokens)
         points = out.points.float()

@@ -20,6 +20,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from ..models import ImageCache, Mono3R, MonoPrediction, PairwiseEncoding, PairwiseNet, Refiner
+from ..models.layers.precision import half_precision_compute
 from ..models.memory import activations_in_heap, return_memory_to_os, weights_in_own_pages
 from ..models.mono3r import decode_and_refine, monocular_prediction
 from .align import PairPredictions
@@ -50,7 +51,10 @@ def autocast_context(device: torch.device, dtype: str | None):
     if dtype in (None, "fp32"):
         return contextlib.nullcontext()
     dt = {"bf16": torch.bfloat16, "fp16": torch.float16}[dtype]
-    return torch.autocast(device.type, dtype=dt)
+    stack = contextlib.ExitStack()
+    stack.enter_context(torch.autocast(device.type, dtype=dt))
+    stack.enter_context(half_precision_compute(device, dt))
+    return stack
 
 
 def pair_bytes(h: int, w: int) -> int:

@@ -13,7 +13,7 @@ from ..io.images import View, load_images
 from ..io.scene import Scene
 from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
 from ..models.cpu_inference import WINOGRAD_MIN_CHANNELS, optimize_for_cpu_inference_
-from ..models.layers.precision import cpu_has_native
+from ..models.layers.precision import cpu_has_native, half_precision_compute
 from .align import global_align
 from .inference import StagedModel, pair_bytes, run_pairs
 from .pairs import make_pairs, max_images_for
@@ -65,9 +65,15 @@ UNTRAINED_REFINER_MESSAGE = (
 
 def _slow_half_message(half: torch.dtype) -> str:
     if half == torch.bfloat16:
-        return "--dtype bf16: this CPU has no AMX or AVX512-BF16, so bf16 runs emulated, usually slower than fp32"
+        return (
+            "--dtype bf16: this CPU has no AMX or AVX512-BF16, so bf16 matmuls are emulated in fp32: "
+            "bf16 numbers, no faster than --dtype fp32"
+        )
     hint = "; --dtype bf16 is native here" if cpu_has_native(torch.bfloat16) else ""
-    return f"--dtype fp16: this CPU has no AMX-FP16, so fp16 matmuls run at about the fp32 rate or slower{hint}"
+    return (
+        "--dtype fp16: this CPU has no AMX-FP16, so fp16 matmuls are emulated in fp32: fp16 numbers, "
+        f"no faster than --dtype fp32{hint}"
+    )
 
 
 def staged_model(
@@ -202,6 +208,7 @@ def reconstruct(
             model_name = f"Mono3R ({checkpoint})"
         dtype = None
     else:
+        half = None  # autocast_context in run_pairs handles dtype for a model given in float32
         net = model.pairwise if isinstance(model, Mono3R) else model
         size = size or max(net.cfg.img_size)
         check_size(net)
@@ -226,9 +233,11 @@ def reconstruct(
             f"{budget / 1e9:.1f} GB the '{graph}' graph allows about {allowed} images (try swin-5 or logwin-3)"
         )
     images = torch.cat([v.img for v in views])
-    pred = run_pairs(
-        model, images, pairs, batch_size=batch_size, device=device, dtype=dtype, progress=progress, timings=timings
-    )
+    # Weights cast to half (the staged path) compute in it outside autocast too.
+    with half_precision_compute(device, half):
+        pred = run_pairs(
+            model, images, pairs, batch_size=batch_size, device=device, dtype=dtype, progress=progress, timings=timings
+        )
     t0 = time.perf_counter()
     res = global_align(pred, n_views=len(views), iters=iters, progress=progress)
     timings["global alignment"] = time.perf_counter() - t0
