@@ -1,4 +1,9 @@
-"""Shared test configuration. The parity data location is defined here and nowhere else."""
+"""Shared test configuration. The parity data location is defined here and nowhere else.
+
+The parity vectors live in the repository (``tests/data/parity``, see ``tests/parity_data.py``);
+each session rebuilds the original files once into ``tests/.parity_build/`` and checks every
+SHA-256, so a missing or damaged vector fails the whole run before any test.
+"""
 
 from __future__ import annotations
 
@@ -6,16 +11,20 @@ from pathlib import Path
 
 import pytest
 import torch
+from parity_data import DATA, build
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-PARITY = REPO_ROOT.parent / "shared" / "parity"
+PARITY = Path()  # set by pytest_sessionstart
 
 
 def pytest_sessionstart(session):
-    if not PARITY.is_dir():
-        raise pytest.UsageError(
-            f"parity data not found at {PARITY}: the parity tests need ../shared/parity beside the checkout"
-        )
+    global PARITY
+    if not (DATA / "manifest.json").is_file():
+        raise pytest.UsageError(f"parity data not found at {DATA}: the parity tests cannot run without it")
+    try:
+        PARITY = build()
+    except (OSError, RuntimeError, ValueError) as e:
+        raise pytest.UsageError(f"parity data in {DATA} could not be rebuilt: {e}") from None
     torch.set_num_threads(2)
 
 

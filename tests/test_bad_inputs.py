@@ -360,3 +360,17 @@ def test_unexpected_errors_are_short_and_debug_shows_them(two_photos, tmp_path, 
     assert not (tmp_path / "out").exists()
     with pytest.raises(KeyError):
         main(["--debug", "reconstruct", str(two_photos), "--out", str(tmp_path / "out"), "--quiet"])
+
+
+def test_names_with_spaces_stay_whole_in_the_binary_colmap_model(two_photos, tmp_path):
+    import pycolmap
+
+    src = tmp_path / "src"
+    src.mkdir()
+    for k in range(2):
+        shutil.copy(two_photos / f"view{k}.png", src / f"fötö {k}.png")
+    out = tmp_path / "out"
+    with pytest.warns(UserWarning, match="cannot hold image names with spaces"):
+        assert _reconstruct(src, out, "--min-conf", "1") == 0
+    rec = pycolmap.Reconstruction(str(out / "colmap"))
+    assert sorted(im.name for im in rec.images.values()) == ["fötö 0.png", "fötö 1.png"]

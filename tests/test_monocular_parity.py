@@ -68,17 +68,18 @@ def _hook_outputs(model, names, pre_names=()):
     return got, handles
 
 
-def _assert_stored_intermediates(got: dict, V, prefix: str) -> None:
-    """Every stored vector under ``prefix`` (at least 10) matches the hooked tensor of its name."""
+def _assert_stored_intermediates(got: dict, V, prefix: str, at_least: int) -> None:
+    """Every stored vector under ``prefix`` (at least ``at_least``) matches the hooked tensor of
+    its name. Which images keep which intermediates: tests/parity_data.py TRIM."""
     stored = [k for k in V if k.startswith(prefix)]
-    assert len(stored) >= 10
+    assert len(stored) >= at_least, f"{prefix}: {len(stored)} intermediates stored"
     for key in stored:
         name = key[len(prefix) :]
         assert_close_moge(got[name][: V[key].shape[0]], V[key], key)
 
 
-@pytest.mark.parametrize("image", ["A", "L", "P"])
-def test_v1_intermediates(image):
+@pytest.mark.parametrize("image, at_least", [("A", 4), ("L", 20)])
+def test_v1_intermediates(image, at_least):
     model, V, x = _model(1), _vectors(1), _images()[image]
     depth = len(model.backbone.blocks)
     names = [f"head.projects.{j}" for j in range(4)] + [f"head.upsample_blocks.{i}" for i in range(3)]
@@ -92,10 +93,10 @@ def test_v1_intermediates(image):
     for j, (tokens, cls) in enumerate(got.pop("head.input")):
         got[f"head.input.hidden_states.{j}.patch_tokens"] = tokens
         got[f"head.input.hidden_states.{j}.class_token"] = cls
-    _assert_stored_intermediates(got, V, f"v1/inter/{image}/")
+    _assert_stored_intermediates(got, V, f"v1/inter/{image}/", at_least)
 
 
-@pytest.mark.parametrize("image", ["A", "L", "P"])
+@pytest.mark.parametrize("image", ["L"])
 def test_v2_intermediates(image):
     model, V, x = _model(2), _vectors(2), _images()[image]
     depth = len(model.encoder.backbone.blocks)
@@ -113,7 +114,7 @@ def test_v2_intermediates(image):
         got[f"neck.output.{lvl}"] = t
     for head in ("points_head", "mask_head", "normal_head"):
         got[f"{head}.output.4"] = got.pop(head)[4]
-    _assert_stored_intermediates(got, V, f"v2/inter/{image}/")
+    _assert_stored_intermediates(got, V, f"v2/inter/{image}/", 20)
 
 
 @pytest.mark.parametrize("version", [1, 2])

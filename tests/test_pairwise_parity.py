@@ -74,6 +74,9 @@ def _run_case(net, V, case):
     return out, (tok1, tok2), cap.calls
 
 
+INTERMEDIATES_CASE = "sq"
+
+
 @pytest.mark.parametrize("source", SOURCES)
 @pytest.mark.parametrize("model", MODELS)
 def test_outputs_and_intermediates(model, source):
@@ -81,6 +84,7 @@ def test_outputs_and_intermediates(model, source):
     net = _net(model, source)
     L = net.cfg.dec_depth
     checked = 0
+    with_intermediates = set()
     for case, info in meta["cases"].items():
         out, toks, calls = _run_case(net, V, case)
         b = V[f"{case}/view1/img"].shape[0]
@@ -131,8 +135,10 @@ def test_outputs_and_intermediates(model, source):
                         mine[f"head/call{c}/refinenet{k}"] = calls[f"{hp}.dpt.scratch.refinenet{k}"][c]
                 else:
                     mine[f"head/call{c}/raw"] = calls[f"{hp}.proj"][c]
+            # Intermediates are stored for one case (tests/parity_data.py TRIM), outputs for all.
             stored = [k for k in V if k.startswith(pre)]
-            assert stored, f"no intermediates for {pre}"
+            if stored:
+                with_intermediates.add(case)
             for key in stored:
                 name = key[len(pre) :]
                 assert name in mine, f"intermediate {name} not produced"
@@ -141,7 +147,9 @@ def test_outputs_and_intermediates(model, source):
                 else:
                     assert_close_rel(mine[name], V[key], name=key)
                 checked += 1
-    assert checked > 100
+    assert with_intermediates == {INTERMEDIATES_CASE}, with_intermediates
+    # every output of every case, and every stored intermediate
+    assert checked == 4 * len(meta["cases"]) + sum("/inter/" in k for k in V) > 40
 
 
 def test_bitwise_repeatable_and_formats_agree():

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import struct
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -128,6 +129,13 @@ def write_colmap(scene: Scene, folder, max_points: int = 200_000, binary: bool =
     for k in range(scene.num_views):
         sel = np.nonzero(v == k)[0]
         point_idx[sel] = np.arange(len(sel))
+    spaced = [n for n in scene.names if any(ch.isspace() for ch in n)]
+    if text and spaced:
+        warnings.warn(
+            f"COLMAP's text model cannot hold image names with spaces ({', '.join(spaced[:3])}): readers cut them "
+            "at the first space in images.txt; the binary model (images.bin) has them whole",
+            stacklevel=2,
+        )
     if text:
         lines = ["# Camera list: CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
         lines += [
