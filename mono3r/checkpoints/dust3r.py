@@ -131,7 +131,9 @@ def detect_format(path) -> str:
 
 
 def load_pairwise(path, device: str | torch.device = "cpu") -> PairwiseNet:
-    """Load a DUSt3R network from an official ``.pth``, a HF folder or our ``.safetensors``."""
+    """Load a DUSt3R network from an official ``.pth``, a HF folder, our ``.safetensors``, a
+    shipped name or a Hugging Face repo id / alias (see :mod:`~mono3r.checkpoints.registry`)."""
+    path = resolve_checkpoint(path)
     fmt = detect_format(path)
     if fmt == "hf":
         cfg, state = read_hf_folder(path)

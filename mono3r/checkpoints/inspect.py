@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from .dust3r import build_pairwise, config_from_kwargs, detect_format, read_hf_folder, read_official_pth
 from .errors import CheckpointError, safe_torch_load
 from .moge import build_monocular, checked_model_config, read_moge_pt
+from .registry import resolve_checkpoint
 from .state_dict import ours_recipe, read_ours
 
 
@@ -46,6 +47,7 @@ def _describe_monocular(fmt: str, model) -> CheckpointInfo:
 
 
 def inspect_checkpoint(path) -> CheckpointInfo:
+    path = resolve_checkpoint(path)
     fmt = detect_format(path)
     if fmt == "hf":
         cfg, state = read_hf_folder(path)

@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import torch
 
-from ..checkpoints.registry import DEFAULT_MODEL
+from ..checkpoints.registry import DEFAULT_MODEL, resolve_hub
 from ..io.images import View, load_images
 from ..io.scene import Scene
 from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
@@ -20,7 +20,9 @@ from .pairs import make_pairs, max_images_for
 
 
 def load_model(checkpoint, mono=None) -> PairwiseNet | Mono3R:
-    """A Mono3R checkpoint (ours), or a DUSt3R checkpoint (+ optional MoGe one: fresh refiner)."""
+    """A Mono3R checkpoint (ours), or a DUSt3R checkpoint (+ optional MoGe one: fresh refiner).
+    Each may be a path, a shipped name or a Hugging Face repo id / alias."""
+    checkpoint, mono = resolve_hub(checkpoint), resolve_hub(mono)
     from ..checkpoints import load_pairwise
 
     if _is_mono3r_file(checkpoint, mono):
@@ -188,6 +190,7 @@ def reconstruct(
     if model is None:
         if checkpoint is None:
             checkpoint = DEFAULT_MODEL
+        checkpoint, mono = resolve_hub(checkpoint), resolve_hub(mono)
         if size is None:
             size = trained_size(checkpoint)
         # Our own copy, loaded one branch at a time (see StagedModel). Half precision casts the
