@@ -54,7 +54,8 @@ def _cmd_reconstruct(args) -> int:
     )
     t1 = time.perf_counter()
     with output_folder(args.out, args.overwrite) as tmp:
-        files = {k: Path(args.out) / p.relative_to(tmp) for k, p in export_all(scene, tmp).items()}
+        written = export_all(scene, tmp, depth_photo_size=args.depth_photo_size)
+        files = {k: Path(args.out) / p.relative_to(tmp) for k, p in written.items()}
     t2 = time.perf_counter()
     info = scene.info
     print(
@@ -73,6 +74,17 @@ def _cmd_reconstruct(args) -> int:
             f"warning: no pixel reaches --min-conf {args.min_conf} (highest confidence {scene.conf.max():.3f}): "
             "the point cloud and COLMAP points are empty; lower --min-conf",
             file=sys.stderr,
+        )
+    cut = []
+    for k, name in enumerate(scene.names):
+        x0, y0, x1, y1 = scene.photo_crop(k)
+        ph, pw = scene.photo_hw[k]
+        if (x1 - x0) * (y1 - y0) < 0.995 * pw * ph:
+            cut.append(f"{name} ({x1 - x0:.0f}x{y1 - y0:.0f} of {pw}x{ph})")
+    if cut:
+        print(
+            f"note: {len(cut)} photo(s) centre-cropped to the part the model saw, e.g. {cut[0]}; cameras.json and "
+            "the COLMAP model are in the photos' pixels, with each crop box in cameras.json"
         )
     for k, p in files.items():
         print(f"  {k:8s} -> {p}")
@@ -360,6 +372,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=_int_at_least(1),
         default=2,
         help="pairs decoded at once, and images per batch of the encoders (default 2)",
+    )
+    rec.add_argument(
+        "--depth-photo-size",
+        action="store_true",
+        help="write depth PNGs on the original photos' pixel grid (default: the network's; cameras.json maps both)",
     )
     rec.add_argument("--quiet", action="store_true", help="no progress bars")
     rec.set_defaults(func=_cmd_reconstruct)

@@ -55,7 +55,8 @@ def test_outputs_open_in_their_readers(reconstruction):
     for c in cams:
         c2w = np.array(c["cam2world"])
         assert c2w.shape == (4, 4) and np.allclose(c2w[:3, :3] @ c2w[:3, :3].T, np.eye(3), atol=1e-5)
-        assert np.array(c["K"]).shape == (3, 3) and c["width"] == 64 and c["height"] == 48
+        assert np.array(c["K"]).shape == (3, 3) and (c["width"], c["height"]) == (128, 96)  # the photo
+        assert (c["network"]["width"], c["network"]["height"]) == (64, 48) and c["crop"] == [0, 0, 128, 96]
     # PLY and GLB through trimesh
     ply = trimesh.load(out / "points.ply")
     assert len(ply.vertices) == 4 * 48 * 64

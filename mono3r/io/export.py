@@ -106,24 +106,26 @@ def write_viewer(scene: Scene, path, max_points: int = 200_000) -> Path:
 
 
 def write_colmap(scene: Scene, folder, max_points: int = 200_000, binary: bool = True, text: bool = True) -> Path:
-    """A COLMAP sparse model: one PINHOLE camera per view, poses, and 3D points with a
+    """A COLMAP sparse model: one PINHOLE camera per view in its original photo's pixels (the
+    crop and resize undone, so the model matches the photo files), poses, and 3D points with a
     one-observation track each (the pixel they came from; points behind that camera, which
     COLMAP cannot project, are left out). Pixel centres at +0.5, as COLMAP."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    h, w = scene.hw
     xyz, rgb, (v, r, c) = _points(scene, max_points, in_front=True)
     order = np.argsort(v, kind="stable")
     xyz, rgb, v, r, c = xyz[order], rgb[order], v[order], r[order], c[order]
-    cams = [
-        (k + 1, "PINHOLE", w, h, [scene.K[k][0, 0], scene.K[k][1, 1], scene.K[k][0, 2], scene.K[k][1, 2]])
-        for k in range(scene.num_views)
-    ]
+    # In the original photos' pixels, so the model opens with the photos themselves.
+    cams = []
+    for k in range(scene.num_views):
+        K = scene.photo_K(k)
+        ph, pw = (int(x) for x in scene.photo_hw[k])
+        cams.append((k + 1, "PINHOLE", pw, ph, [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]))
     images = []
     for k in range(scene.num_views):
         q, t = w2c_quaternion(scene.cam2world[k])
         sel = np.nonzero(v == k)[0]
-        pts2d = np.stack([c[sel] + 0.5, r[sel] + 0.5], 1)
+        pts2d = scene.to_photo_pixels(k, np.stack([c[sel] + 0.5, r[sel] + 0.5], 1))
         images.append((k + 1, q, t, k + 1, scene.names[k], pts2d, sel + 1))
     point_idx = np.zeros(len(xyz), dtype=np.int64)
     for k in range(scene.num_views):
@@ -232,17 +234,39 @@ def unique_stems(names: list[str]) -> list[str]:
     return out
 
 
-def write_depth_maps(scene: Scene, folder) -> Path:
+def depth_at_photo_size(scene: Scene, k: int) -> np.ndarray:
+    """View ``k``'s depth resampled (nearest) onto its original photo's pixel grid: ``(H, W)`` of
+    the photo, 0 outside the crop the model saw. Depth is z along the optical axis, which a 2D
+    resize or crop of the image does not change."""
+    ph, pw = (int(x) for x in scene.photo_hw[k])
+    h, w = scene.hw
+    inv = np.linalg.inv(scene.photo_from_network[k])
+    u = np.floor((np.arange(pw) + 0.5) * inv[0, 0] + inv[0, 2]).astype(np.int64)
+    v = np.floor((np.arange(ph) + 0.5) * inv[1, 1] + inv[1, 2]).astype(np.int64)
+    inside = (v[:, None] >= 0) & (v[:, None] < h) & (u[None] >= 0) & (u[None] < w)
+    out = scene.depth[k][v.clip(0, h - 1)[:, None], u.clip(0, w - 1)[None]]
+    return np.where(inside, out, 0.0).astype(np.float32)
+
+
+def write_depth_maps(scene: Scene, folder, photo_size: bool = False) -> Path:
     """Per view: 16-bit depth PNG (``depth = png * scale``), 8-bit confidence PNG, colour
-    previews; ``depth.json`` holds each view's scale."""
+    previews; ``depth.json`` holds each view's scale. ``photo_size``: the depth PNG on the
+    original photo's pixel grid (:func:`depth_at_photo_size`) instead of the network's."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     scales = {}
     for k, stem in enumerate(unique_stems(scene.names)):
         d = np.nan_to_num(scene.depth[k], nan=0.0, posinf=0.0, neginf=0.0).clip(min=0)
-        scale = float(d.max()) / 65535 if d.max() > 0 else 1.0
-        scales[f"{stem}_depth.png"] = scale
-        _save_png(PIL.Image.fromarray(np.round(d / scale).astype(np.uint16)), folder / f"{stem}_depth.png")
+        if photo_size:
+            full = depth_at_photo_size(scene, k)
+            full = np.nan_to_num(full, nan=0.0, posinf=0.0, neginf=0.0).clip(min=0)
+            scale = float(full.max()) / 65535 if full.max() > 0 else 1.0
+            scales[f"{stem}_depth.png"] = scale
+            _save_png(PIL.Image.fromarray(np.round(full / scale).astype(np.uint16)), folder / f"{stem}_depth.png")
+        else:
+            scale = float(d.max()) / 65535 if d.max() > 0 else 1.0
+            scales[f"{stem}_depth.png"] = scale
+            _save_png(PIL.Image.fromarray(np.round(d / scale).astype(np.uint16)), folder / f"{stem}_depth.png")
         valid = scene.mask[k] & (d > 0)
         lo, hi = np.percentile(d[valid], [2, 98]) if valid.any() else (0.0, 1.0)
         prev = colormap((d - lo) / max(hi - lo, 1e-12))
@@ -252,26 +276,45 @@ def write_depth_maps(scene: Scene, folder) -> Path:
         c8 = np.round(255 * (conf - conf.min()) / max(float(conf.max() - conf.min()), 1e-12)).astype(np.uint8)
         _save_png(PIL.Image.fromarray(c8), folder / f"{stem}_conf.png")
         _save_png(PIL.Image.fromarray(colormap(c8 / 255.0)), folder / f"{stem}_conf_preview.png")
-    meta = {"depth_png": "depth = value * scale (z along the optical axis, scene units)", "scale": scales}
+    meta = {
+        "depth_png": "depth = value * scale (z along the optical axis, scene units)",
+        "grid": "original photo pixels (0 outside the crop)" if photo_size else "network pixels (see cameras.json)",
+        "scale": scales,
+    }
     atomic_write(folder / "depth.json", lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=2)))
     return folder
 
 
 def write_cameras_json(scene: Scene, path) -> Path:
+    """Per view: ``name``, ``cam2world``, and ``K``, ``width``, ``height`` of the original photo,
+    ``crop`` (``[x0, y0, x1, y1]`` in photo pixels: what the model saw, before resizing), and the
+    ``network`` camera (``K``, ``width``, ``height`` of the image the model saw)."""
     h, w = scene.hw
-    views = [
-        {"name": n, "cam2world": scene.cam2world[k].tolist(), "K": scene.K[k].tolist(), "width": w, "height": h}
-        for k, n in enumerate(scene.names)
-    ]
+    views = []
+    for k, n in enumerate(scene.names):
+        ph, pw = (int(x) for x in scene.photo_hw[k])
+        views.append(
+            {
+                "name": n,
+                "cam2world": scene.cam2world[k].tolist(),
+                "K": scene.photo_K(k).tolist(),
+                "width": pw,
+                "height": ph,
+                "crop": scene.photo_crop(k),
+                "network": {"K": scene.K[k].tolist(), "width": w, "height": h},
+            }
+        )
     doc = {
-        "conventions": "cam2world 4x4, OpenCV axes (x right, y down, z forward); K in pixels, pixel centres at +0.5",
+        "conventions": "cam2world 4x4, OpenCV axes (x right, y down, z forward); K, width, height and crop in "
+        "pixels of the original photo (network: of the image the model saw), pixel centres at +0.5",
         "views": views,
     }
     return atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(doc, indent=2)))
 
 
-def export_all(scene: Scene, out_dir) -> dict[str, Path]:
-    """Every export into ``out_dir``; returns what went where."""
+def export_all(scene: Scene, out_dir, depth_photo_size: bool = False) -> dict[str, Path]:
+    """Every export into ``out_dir``; returns what went where. ``depth_photo_size``: depth PNGs
+    on the photos' pixel grids (see :func:`write_depth_maps`)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     return {
@@ -280,6 +323,6 @@ def export_all(scene: Scene, out_dir) -> dict[str, Path]:
         "viewer": write_viewer(scene, out / "viewer.html"),
         "cameras": write_cameras_json(scene, out / "cameras.json"),
         "colmap": write_colmap(scene, out / "colmap"),
-        "depth": write_depth_maps(scene, out / "depth"),
+        "depth": write_depth_maps(scene, out / "depth", photo_size=depth_photo_size),
         "scene": scene.save(out / "scene.npz"),
     }

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -44,12 +44,22 @@ class View:
     instance: str
     name: str  # source file name
     original_hw: tuple[int, int]  # after EXIF orientation, before resizing
+    # (3, 3) float64: network pixel coordinates -> the photo's (continuous, pixel centres at
+    # +0.5 in both): undoes the crop and the resize.
+    photo_from_network: np.ndarray = field(default_factory=lambda: np.eye(3))
 
     def __getitem__(self, key: str):
         return getattr(self, key)
 
     def keys(self):
-        return ("img", "true_shape", "idx", "instance", "name", "original_hw")
+        return ("img", "true_shape", "idx", "instance", "name", "original_hw", "photo_from_network")
+
+    def cropped(self, top: int, left: int, h: int, w: int) -> View:
+        """This view cut to the ``h x w`` window at ``(top, left)`` of its network image."""
+        shift = np.array([[1.0, 0, left], [0, 1, top], [0, 0, 1]])
+        img = self.img[..., top : top + h, left : left + w].contiguous()
+        shape = torch.tensor([[h, w]], dtype=torch.int32)
+        return View(img, shape, self.idx, self.instance, self.name, self.original_hw, self.photo_from_network @ shift)
 
     @property
     def rgb(self) -> np.ndarray:
@@ -128,6 +138,15 @@ def preprocess_geometry(w: int, h: int, size: int, square_ok: bool = False, patc
     return (nw, nh), interp, tuple(int(round(b)) for b in box)
 
 
+def photo_from_network(w: int, h: int, size: int, square_ok: bool = False, patch_size: int = 16) -> np.ndarray:
+    """``(3, 3)``: the affine map from network pixel coordinates to the ``w x h`` photo's, for
+    the resize and crop :func:`preprocess` applies (continuous coordinates, pixel centres at +0.5
+    in both: a resize scales them, a crop shifts them)."""
+    (nw, nh), _, (left, top, _, _) = preprocess_geometry(w, h, size, square_ok, patch_size)
+    sx, sy = w / nw, h / nh
+    return np.array([[sx, 0.0, sx * left], [0.0, sy, sy * top], [0.0, 0.0, 1.0]])
+
+
 def preprocess(img: PIL.Image.Image, size: int, square_ok: bool = False, patch_size: int = 16) -> PIL.Image.Image:
     """Resize and centre-crop an RGB PIL image as described in the module docstring."""
     new_size, interp, box = preprocess_geometry(img.width, img.height, size, square_ok, patch_size)
@@ -184,6 +203,7 @@ def load_images(
                 instance=str(idx),
                 name=path.name,
                 original_hw=(im.height, im.width),
+                photo_from_network=photo_from_network(im.width, im.height, size, square_ok, patch_size),
             )
         )
     return views

@@ -143,9 +143,12 @@ def _common_crop(views: list[View]) -> tuple[list[View], bool]:
     out = []
     for v in views:
         H, W = v.img.shape[-2:]
-        top, left = (H - h) // 2, (W - w) // 2
-        img = v.img[..., top : top + h, left : left + w].contiguous()
-        out.append(View(img, torch.tensor([[h, w]], dtype=torch.int32), v.idx, v.instance, v.name, v.original_hw))
+        out.append(v.cropped((H - h) // 2, (W - w) // 2, h, w))
+    warnings.warn(
+        f"the photos give network images of {len(shapes)} sizes ({', '.join(f'{a}x{b}' for b, a in sorted(shapes))}"
+        f"); all are centre-cropped to {w}x{h} for alignment (each view's crop box is in cameras.json)",
+        stacklevel=3,
+    )
     return out, True
 
 
@@ -255,6 +258,8 @@ def reconstruct(
         mask=conf >= min_conf,
         cam2world=res.cam2world.double().numpy(),
         K=res.K.double().numpy(),
+        photo_from_network=np.stack([v.photo_from_network for v in views]),
+        photo_hw=np.array([v.original_hw for v in views], dtype=np.int64),
         info={
             "pairs": len(pairs),
             "graph": graph,
