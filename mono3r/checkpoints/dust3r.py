@@ -23,7 +23,7 @@ from ..models.pairwise import PairwiseConfig, PairwiseNet
 from .errors import CheckpointError, safe_torch_load
 from .model_string import ModelStringError, parse_model_string
 from .registry import resolve_checkpoint
-from .state_dict import load_strict, read_ours, read_safetensors, save_ours
+from .state_dict import load_strict, read_ours, read_safetensors, safetensors_meta_state, save_ours
 from .validate import PAIRWISE_FIELDS, check_config, excerpt
 
 # kwargs upstream accepts that have no effect on weights or inference.
@@ -98,7 +98,9 @@ def read_official_pth(path, ckpt: dict | None = None) -> tuple[PairwiseConfig, d
     return config_from_kwargs(path, kwargs, state, "model string"), state
 
 
-def read_hf_folder(path) -> tuple[PairwiseConfig, dict]:
+def read_hf_folder(path, header_only: bool = False) -> tuple[PairwiseConfig, dict]:
+    """``(config, state)`` of a Hugging Face folder; ``header_only``: the state as meta tensors
+    from the safetensors header (enough for the config, no weight is read)."""
     path = Path(path)
     cfg_file, weights = path / "config.json", path / "model.safetensors"
     for f in (cfg_file, weights):
@@ -110,7 +112,7 @@ def read_hf_folder(path) -> tuple[PairwiseConfig, dict]:
         kwargs = json.loads(cfg_file.read_text())  # accepts the Infinity tokens the hub mixin writes
     except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
         raise CheckpointError(cfg_file, f"invalid JSON: {excerpt(str(e))}") from None
-    state, _ = read_safetensors(weights)
+    state = safetensors_meta_state(weights) if header_only else read_safetensors(weights)[0]
     return config_from_kwargs(cfg_file, kwargs, state, "config.json"), state
 
 

@@ -5,11 +5,16 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 
-from .dust3r import build_pairwise, config_from_kwargs, detect_format, read_hf_folder, read_official_pth
+import torch
+
+from ..models.monocular import MoGeV1, MoGeV2
+from ..models.pairwise import PairwiseNet
+from .dust3r import config_from_kwargs, detect_format, read_hf_folder, read_official_pth
 from .errors import CheckpointError, safe_torch_load
-from .moge import build_monocular, checked_model_config, read_moge_pt
+from .moge import checked_model_config, read_moge_pt
 from .registry import resolve_checkpoint
-from .state_dict import ours_recipe, read_ours
+from .state_dict import NO_TENSORS, ours_recipe, read_ours
+from .validate import excerpt
 
 
 @dataclass
@@ -46,23 +51,30 @@ def _describe_monocular(fmt: str, model) -> CheckpointInfo:
     return CheckpointInfo(fmt, "monocular (MoGe)", arch, sum(p.numel() for p in model.parameters()), details)
 
 
+def _on_meta(build):
+    """The module ``build()`` makes, on the meta device: its shapes and parameter count, no weights."""
+    with torch.device("meta"):
+        return build()
+
+
 def inspect_checkpoint(path) -> CheckpointInfo:
+    """Describe a checkpoint from its configuration and tensor shapes alone: safetensors headers,
+    ``config.json``, the pickled dict of a torch file (its tensors memory-mapped, not read)."""
     path = resolve_checkpoint(path)
     fmt = detect_format(path)
     if fmt == "hf":
-        cfg, state = read_hf_folder(path)
+        cfg, _ = read_hf_folder(path, header_only=True)
         return _describe_pairwise(
-            "Hugging Face folder (config.json + model.safetensors)", build_pairwise(path, cfg, state)
+            "Hugging Face folder (config.json + model.safetensors)", _on_meta(lambda: PairwiseNet(cfg))
         )
     if fmt == "pth":
         ckpt = safe_torch_load(path)
         if "model_config" in ckpt:
-            version, config, state = read_moge_pt(path, ckpt)
-            return _describe_monocular(
-                "MoGe model.pt (torch zip, weights_only)", build_monocular(path, version, config, state)
-            )
-        cfg, state = read_official_pth(path, ckpt)
-        return _describe_pairwise("official DUSt3R .pth (torch zip, weights_only)", build_pairwise(path, cfg, state))
+            version, config, _ = read_moge_pt(path, ckpt)
+            cls = MoGeV1 if version == 1 else MoGeV2
+            return _describe_monocular("MoGe model.pt (torch zip, weights_only)", _on_meta(lambda: cls(**config)))
+        cfg, _ = read_official_pth(path, ckpt)
+        return _describe_pairwise("official DUSt3R .pth (torch zip, weights_only)", _on_meta(lambda: PairwiseNet(cfg)))
     info = _describe_ours(path)
     recipe = ours_recipe(path)
     if recipe:
@@ -72,34 +84,35 @@ def inspect_checkpoint(path) -> CheckpointInfo:
 
 
 def _describe_ours(path) -> CheckpointInfo:
-    kind, config, state = read_ours(path)
+    kind, config, _ = read_ours(path, prefix=NO_TENSORS)
     fmt_name = f"mono3r safetensors + JSON config ({kind})"
     if kind == "pairwise":
-        return _describe_pairwise(fmt_name, build_pairwise(path, config_from_kwargs(path, config), state))
+        cfg = config_from_kwargs(path, config)
+        return _describe_pairwise(fmt_name, _on_meta(lambda: PairwiseNet(cfg)))
     if kind == "monocular":
         if not isinstance(config, dict):
             raise CheckpointError(path, "malformed monocular header: expected {version, model_config}")
         version = config.get("version")
         mono_cfg = checked_model_config(path, version, config.get("model_config"))
-        return _describe_monocular(fmt_name, build_monocular(path, version, mono_cfg, state))
+        cls = MoGeV1 if version == 1 else MoGeV2
+        return _describe_monocular(fmt_name, _on_meta(lambda: cls(**mono_cfg)))
     if kind == "mono3r":
-        from .mono3r import load_mono3r
+        from ..models.refine import Refiner
+        from .mono3r import mono3r_configs
 
-        model = load_mono3r(path)
-        pw = _describe_pairwise(fmt_name, model.pairwise)
-        mono = _describe_monocular(fmt_name, model.monocular)
-        r = model.refiner.cfg
+        pcfg, (mono_cls, mono_cfg), rcfg = mono3r_configs(path, config)
+        pairwise = _on_meta(lambda: PairwiseNet(pcfg))
+        monocular = _on_meta(lambda: mono_cls(**mono_cfg))
+        refiner = _on_meta(lambda: Refiner(rcfg))
+        pw = _describe_pairwise(fmt_name, pairwise)
+        mono = _describe_monocular(fmt_name, monocular)
+        n_ref = sum(p.numel() for p in refiner.parameters())
         details = {
             "pairwise": pw.architecture,
             "monocular": mono.architecture,
-            "refiner": f"ConvGRU hidden {r.mono_dim}, cond {r.cond_dim}, stride {r.stride}, {r.iters} iterations "
-            f"({sum(p.numel() for p in model.refiner.parameters()):,} parameters)",
+            "refiner": f"ConvGRU hidden {rcfg.mono_dim}, cond {rcfg.cond_dim}, stride {rcfg.stride}, {rcfg.iters} "
+            f"iterations ({n_ref:,} parameters)",
         }
-        return CheckpointInfo(
-            fmt_name,
-            "Mono3R (pairwise + monocular + refiner)",
-            "Mono3R",
-            sum(p.numel() for p in model.parameters()),
-            details,
-        )
-    raise CheckpointError(path, f"unknown model kind {kind!r} in mono3r metadata")
+        n = pw.num_parameters + mono.num_parameters + n_ref
+        return CheckpointInfo(fmt_name, "Mono3R (pairwise + monocular + refiner)", "Mono3R", n, details)
+    raise CheckpointError(path, f"unknown model kind {excerpt(kind)} in mono3r metadata")

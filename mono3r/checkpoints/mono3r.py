@@ -30,7 +30,8 @@ def save_mono3r(model: Mono3R, path, recipe: dict | None = None, dtype: torch.dt
 PARTS = ("pairwise", "monocular", "refiner")
 
 
-def _configs(path, config: dict):
+def mono3r_configs(path, config: dict):
+    """The checked pairwise config, ``(MoGe class, model_config)`` and refiner config of a Mono3R header."""
     if not isinstance(config, dict) or not all(isinstance(config.get(p), dict) for p in PARTS):
         raise CheckpointError(path, "malformed Mono3R config: expected objects 'pairwise', 'monocular', 'refiner'")
     pcfg = config_from_kwargs(path, config["pairwise"], what="pairwise config")
@@ -49,7 +50,7 @@ def load_mono3r_part(path, part: str) -> PairwiseNet | MoGeV1 | MoGeV2 | Refiner
     kind, config, state = read_ours(path, prefix=part + ".")
     if kind != "mono3r":
         raise CheckpointError(path, f"this file holds a {kind!r} model, not Mono3R")
-    pcfg, (mono_cls, mono_cfg), rcfg = _configs(path, config)
+    pcfg, (mono_cls, mono_cfg), rcfg = mono3r_configs(path, config)
     with torch.device("meta"):
         module = {
             "pairwise": lambda: PairwiseNet(pcfg),
@@ -66,7 +67,7 @@ def load_mono3r(path) -> Mono3R:
     kind, config, state = read_ours(path)
     if kind != "mono3r":
         raise CheckpointError(path, f"this file holds a {kind!r} model, not Mono3R")
-    pcfg, (mono_cls, mono_cfg), rcfg = _configs(path, config)
+    pcfg, (mono_cls, mono_cfg), rcfg = mono3r_configs(path, config)
     with torch.device("meta"):
         model = Mono3R(PairwiseNet(pcfg), mono_cls(**mono_cfg), Refiner(rcfg))
     load_strict(path, model, state)

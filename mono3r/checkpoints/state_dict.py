@@ -18,7 +18,7 @@ from .errors import CheckpointError
 from .validate import excerpt
 
 OUR_FORMAT_KEY = "mono3r"
-_NO_TENSORS = "\0"  # a prefix no tensor name has: read_safetensors returns the header only
+NO_TENSORS = "\0"  # a prefix no tensor name has: read_safetensors returns the header only
 
 
 def alias_groups(model: nn.Module) -> dict[str, str]:
@@ -146,6 +146,25 @@ def read_safetensors(path, prefix: str | None = None) -> tuple[dict[str, torch.T
         raise CheckpointError(path, f"not a readable safetensors file (truncated or corrupt?): {e}") from None
 
 
+_ST_DTYPES = {"F64": torch.float64, "F32": torch.float32, "F16": torch.float16, "BF16": torch.bfloat16}
+
+
+def safetensors_meta_state(path) -> dict[str, torch.Tensor]:
+    """The tensors of a ``.safetensors`` file as meta tensors (names, shapes, dtypes) read from
+    its header alone: no tensor data leaves the disk."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            out = {}
+            for k in f.keys():
+                sl = f.get_slice(k)
+                out[k] = torch.empty(sl.get_shape(), dtype=_ST_DTYPES.get(sl.get_dtype(), torch.int64), device="meta")
+            return out
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(path, f"not a readable safetensors file (truncated or corrupt?): {e}") from None
+
+
 def atomic_write(path, write) -> Path:
     """Call ``write(tmp_path)`` then rename onto ``path``, so no half-written file is ever left."""
     path = Path(path)
@@ -198,7 +217,7 @@ def save_ours(
 
 def ours_recipe(path) -> dict | None:
     """The ``recipe`` a file in our format was saved with (header only), or None."""
-    _, meta = read_safetensors(path, prefix=_NO_TENSORS)
+    _, meta = read_safetensors(path, prefix=NO_TENSORS)
     try:
         recipe = json.loads(meta.get(OUR_FORMAT_KEY, "{}")).get("recipe")
     except (json.JSONDecodeError, AttributeError):
@@ -209,7 +228,7 @@ def ours_recipe(path) -> dict | None:
 def ours_kind(path) -> str:
     """The model kind (``pairwise``, ``monocular``, ``mono3r``) of a file in our format, read
     from its header alone (no tensor is loaded)."""
-    kind, _, _ = read_ours(path, prefix=_NO_TENSORS)
+    kind, _, _ = read_ours(path, prefix=NO_TENSORS)
     return kind
 
 
@@ -224,7 +243,7 @@ def read_ours(path, prefix: str | None = None) -> tuple[str, dict, dict[str, tor
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise CheckpointError(path, f"malformed mono3r metadata: {e}") from None
     base = info.get("base")
-    if base is not None and prefix != _NO_TENSORS:
+    if base is not None and prefix != NO_TENSORS:
         tensors = _with_base(path, base, prefix, tensors)
     return kind, config, tensors
 

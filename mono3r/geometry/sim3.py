@@ -18,7 +18,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import roma
 import torch
 
 from .pointmaps import rotate
@@ -80,6 +79,8 @@ def sim3_from_moments(m: Moments, with_scale: bool = True, eps: float = 1e-12) -
     # A well-posed matrix on degenerate rows (their result is overwritten below).
     # SVD rather than roma's default (Horn) for 3x3: 2x faster at the batch sizes used here
     # (10 to 90 matrices: 0.25 vs 0.49 ms, 0.42 vs 0.72 ms), equal to 1e-6.
+    import roma  # imported here: it costs ~3 s at every command start
+
     R = roma.special_procrustes(torch.where(degenerate[:, None, None], eye, m.cov), method="svd")
     R = torch.where(degenerate[:, None, None], eye, R)
     if with_scale:

@@ -7,7 +7,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import roma
 import torch
 
 _PINHOLE_LIKE = {"SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV"}
@@ -15,6 +14,8 @@ _PINHOLE_LIKE = {"SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV
 
 def quat_to_rotmat(q_wxyz) -> np.ndarray:
     """Rotation matrix of a COLMAP ``(qw, qx, qy, qz)`` quaternion (normalised first)."""
+    import roma  # imported here: it costs ~3 s at every command start
+
     w, x, y, z = np.asarray(q_wxyz, dtype=np.float64)
     q = torch.tensor([x, y, z, w], dtype=torch.float64)
     return roma.unitquat_to_rotmat(q / q.norm()).numpy()
@@ -22,6 +23,8 @@ def quat_to_rotmat(q_wxyz) -> np.ndarray:
 
 def w2c_quaternion(cam2world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """COLMAP's world-to-camera ``(qw, qx, qy, qz)`` (``qw >= 0``) and translation."""
+    import roma
+
     R = np.asarray(cam2world, dtype=np.float64)[:3, :3].T
     t = -R @ np.asarray(cam2world, dtype=np.float64)[:3, 3]
     x, y, z, w = roma.rotmat_to_unitquat(torch.from_numpy(R.copy())).numpy()

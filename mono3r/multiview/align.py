@@ -41,7 +41,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-import roma
 import torch
 from tqdm.auto import tqdm
 
@@ -255,6 +254,8 @@ def _fit_cameras(
             sol, info = torch.linalg.solve_ex(H + lam[:, None, None] * diag, grad)
             # a singular system (a view without weight) takes no step
             step[:, cols] = -torch.where((info == 0)[:, None] & sol.isfinite(), sol, torch.zeros_like(sol))
+            import roma  # imported here: it costs ~3 s at every command start
+
             R_new = R @ roma.rotvec_to_rotmat(step[:, :3])
             t_new = t + rotate(step[:, None, 3:6], R)[:, 0]
             g_new = (g + step[:, 6]).clamp(1 / focal_range[1], 1 / focal_range[0])
