@@ -327,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mono3r", description="Mono3R: monocular cues for geometric 3D reconstruction")
     sub = p.add_subparsers(dest="command", required=True)
     info = sub.add_parser("info", help="describe a checkpoint (DUSt3R .pth / HF folder, MoGe model.pt, ours)")
-    info.add_argument("checkpoint")
+    info.add_argument("checkpoint", help="a file or folder, a shipped name (mono3r-mini) or a Hugging Face id / alias")
     info.set_defaults(func=_cmd_info)
 
     rec = sub.add_parser("reconstruct", help="reconstruct a scene from photos")
@@ -405,12 +405,22 @@ def build_parser() -> argparse.ArgumentParser:
     syn.set_defaults(func=_cmd_synth)
 
     ev = sub.add_parser("eval", help="evaluate on a benchmark (paper metrics, per-sequence JSON, summary table)")
-    ev.add_argument("--benchmark", required=True, choices=["synthetic", "7scenes", "nrgbd", "dtu", "eth3d", "tnt"])
+    ev.add_argument(
+        "--benchmark",
+        required=True,
+        choices=["synthetic", "7scenes", "nrgbd", "dtu", "eth3d", "tnt"],
+        help="which benchmark (synthetic needs no --root)",
+    )
     ev.add_argument("--root", help="dataset root (not needed for synthetic)")
     ev.add_argument("--checkpoint", default="mono3r-mini", help="model to evaluate (default: the shipped mono3r-mini)")
     ev.add_argument("--mono", help="MoGe model.pt (with a DUSt3R checkpoint)")
-    ev.add_argument("--baseline", choices=["dust3r", "none"], default="dust3r")
-    ev.add_argument("--out", required=True)
+    ev.add_argument(
+        "--baseline",
+        choices=["dust3r", "none"],
+        default="dust3r",
+        help="dust3r: also score the same weights' pairwise branch, refinement off (default dust3r)",
+    )
+    ev.add_argument("--out", required=True, help="results folder (resumable: finished sequences are kept)")
     ev.add_argument("--frames", type=_int_at_least(2), default=10, help="frames per sequence (default 10)")
     ev.add_argument("--seed", type=int, default=0, help="seed of the frame sampling (default 0)")
     ev.add_argument("--size", type=int, default=224, help="image size (default 224)")
@@ -480,7 +490,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.set_defaults(func=_cmd_train)
 
     vw = sub.add_parser("view", help="open a reconstruction (output folder or scene.npz) in the browser viewer")
-    vw.add_argument("path")
+    vw.add_argument("path", help="a reconstruct output folder or its scene.npz")
     vw.add_argument("--rebuild", action="store_true", help="regenerate viewer.html from scene.npz")
     vw.add_argument("--no-browser", action="store_true", help="only write the HTML file")
     vw.set_defaults(func=_cmd_view)

@@ -374,3 +374,18 @@ def test_names_with_spaces_stay_whole_in_the_binary_colmap_model(two_photos, tmp
         assert _reconstruct(src, out, "--min-conf", "1") == 0
     rec = pycolmap.Reconstruction(str(out / "colmap"))
     assert sorted(im.name for im in rec.images.values()) == ["fötö 0.png", "fötö 1.png"]
+
+
+def test_every_option_has_help():
+    import argparse
+
+    from mono3r.cli import build_parser
+
+    (commands,) = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    missing = [
+        f"{name} {a.dest}"
+        for name, sub in commands.choices.items()
+        for a in sub._actions
+        if a.dest != "help" and not a.help
+    ]
+    assert not missing, missing

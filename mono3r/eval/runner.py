@@ -85,7 +85,7 @@ def run_method(
     pairs = make_pairs(len(images), graph)
     t0 = time.perf_counter()
     pred = run_pairs(model, images, pairs, progress=progress)
-    res = global_align(pred, n_views=len(images), iters=iters)
+    res = global_align(pred, n_views=len(images), iters=iters, progress=progress)
     elapsed = time.perf_counter() - t0
     gt_c2w = np.stack([g["cam2world"] for g in gt])
     if pose == "pnp":
@@ -156,7 +156,8 @@ def evaluate(
         images = torch.cat([p[0] for p in prepared])
         gt = [p[1] for p in prepared]
         for name, net in todo.items():
-            r = run_method(net, images, gt, iters, graph, progress=False, pose=pose)
+            # bars inside each sequence too: per batch of pairs, per alignment iteration
+            r = run_method(net, images, gt, iters, graph, progress=progress, pose=pose)
             r.update(sequence=seq.name, method=name, frame_ids=ids, units=seq.units)
             atomic_write(out / name / f"{safe}.json", lambda t, r=r: Path(t).write_text(json.dumps(r, indent=2)))
     summary = summarize(out, list(methods), benchmark)
