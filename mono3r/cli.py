@@ -269,8 +269,8 @@ def _cmd_train(args) -> int:
 def _cmd_view(args) -> int:
     import webbrowser
 
-    from .io.export import write_viewer
     from .io.scene import Scene
+    from .io.viewer import write_viewer
 
     target = Path(args.path)
     html = target / "viewer.html" if target.is_dir() else target.with_suffix(".html")

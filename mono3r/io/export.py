@@ -14,6 +14,7 @@ import PIL.Image
 from ..checkpoints.state_dict import atomic_write
 from .colmap import w2c_quaternion
 from .scene import Scene
+from .viewer import write_viewer
 
 
 def _points(scene: Scene, max_points: int | None = None, seed: int = 0, in_front: bool = False):
@@ -95,14 +96,6 @@ def write_glb(scene: Scene, path, max_points: int = 500_000) -> Path:
     """GLB with the coloured point cloud and one frustum mesh per camera (trimesh)."""
     data = _trimesh_scene(scene, max_points).export(file_type="glb")
     return atomic_write(path, lambda tmp: Path(tmp).write_bytes(data))
-
-
-def write_viewer(scene: Scene, path, max_points: int = 200_000) -> Path:
-    """A self-contained HTML viewer (three.js inlined by trimesh): points and camera frustums."""
-    from trimesh.viewer.notebook import scene_to_html
-
-    html = scene_to_html(_trimesh_scene(scene, max_points))
-    return atomic_write(path, lambda tmp: Path(tmp).write_text(html))
 
 
 def write_colmap(scene: Scene, folder, max_points: int = 200_000, binary: bool = True, text: bool = True) -> Path:
