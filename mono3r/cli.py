@@ -67,11 +67,12 @@ def _cmd_reconstruct(args) -> int:
     print(f"  {'exports':18s} {t2 - t1:8.2f} s")
     print(
         f"total {t2 - t0:.1f} s; mean confidence {scene.conf.mean():.3f}; "
-        f"{100 * scene.mask.mean():.1f}% of pixels above --min-conf {args.min_conf}"
+        f"{100 * scene.mask.mean():.1f}% of pixels above --min-conf {scene.info['min_conf']:.3g}"
     )
     if not scene.mask.any():
         print(
-            f"warning: no pixel reaches --min-conf {args.min_conf} (highest confidence {scene.conf.max():.3f}): "
+            f"warning: no pixel reaches --min-conf {scene.info['min_conf']:.3g} (highest confidence "
+            f"{scene.conf.max():.3f}): "
             "the point cloud and COLMAP points are empty; lower --min-conf",
             file=sys.stderr,
         )
@@ -283,6 +284,16 @@ def _cmd_view(args) -> int:
     return 0
 
 
+def _cmd_demo(args) -> int:
+    from .demo import launch
+
+    try:
+        launch(args.host, args.port, open_browser=not args.no_browser)
+    except ImportError as e:  # the optional extra is not installed: say how to get it
+        raise ValueError(str(e)) from None
+    return 0
+
+
 def _finite_float(text: str) -> float:
     try:
         v = float(text)
@@ -353,7 +364,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rec.add_argument("--iters", type=_int_at_least(1), default=14, help="global-alignment iterations (default 14)")
     rec.add_argument(
-        "--min-conf", type=_finite_float, default=3.0, help="confidence threshold for exported points (default 3)"
+        "--min-conf",
+        type=_finite_float,
+        help="confidence threshold for exported points (default: 3, or the median confidence where that is lower)",
     )
     rec.add_argument("--device", type=_device, default="cpu", help="cpu | cuda | cuda:N | mps")
     rec.add_argument(
@@ -494,6 +507,12 @@ def build_parser() -> argparse.ArgumentParser:
     vw.add_argument("--rebuild", action="store_true", help="regenerate viewer.html from scene.npz")
     vw.add_argument("--no-browser", action="store_true", help="only write the HTML file")
     vw.set_defaults(func=_cmd_view)
+
+    dm = sub.add_parser("demo", help="a local browser page: drop photos, get the 3D result (needs mono3r[demo])")
+    dm.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this machine)")
+    dm.add_argument("--port", type=_int_at_least(1), default=7860, help="port (default 7860)")
+    dm.add_argument("--no-browser", action="store_true", help="do not open a browser tab")
+    dm.set_defaults(func=_cmd_demo)
     return p
 
 

@@ -133,6 +133,9 @@ def staged_model(
     return StagedModel(pairwise, prepare_decode=decode_phase)
 
 
+DEFAULT_MIN_CONF = 3.0
+
+
 def _common_crop(views: list[View]) -> tuple[list[View], bool]:
     """Centre-crop every view to the smallest common size (alignment needs one image size)."""
     shapes = {tuple(v.img.shape[-2:]) for v in views}
@@ -160,7 +163,7 @@ def reconstruct(
     graph: str = "complete",
     size: int | None = None,
     iters: int = 14,
-    min_conf: float = 3.0,
+    min_conf: float | None = None,
     device: str = "cpu",
     dtype: str | None = None,
     half_heads: bool = False,
@@ -175,6 +178,9 @@ def reconstruct(
     converted by :func:`~mono3r.models.cpu_inference.optimize_for_cpu_inference_` (packed GEMM
     weights, channels-last convs); nothing of it is alive during global alignment. A
     ``model`` passed in is used as it is.
+
+    ``min_conf``: the confidence a pixel needs to be exported (``Scene.mask``); None: 3, or the
+    median confidence where that is lower.
 
     ``dtype`` 'bf16' / 'fp16' casts the transformer weights once; ``half_heads`` casts both
     branches' heads and the refiner too (faster, a little less accurate: see ``bench/multiview.py``).
@@ -249,6 +255,10 @@ def reconstruct(
     timings["global alignment"] = time.perf_counter() - t0
     rgb = np.stack([v.rgb for v in views])
     conf = res.conf.numpy()
+    if min_conf is None:
+        # DUSt3R's usual 3, unless most of this model's confidences are below it (the small
+        # shipped models': a fixed 3 exported none of their points)
+        min_conf = min(DEFAULT_MIN_CONF, float(np.median(conf)))
     return Scene(
         names=[v.name for v in views],
         images=rgb,
