@@ -163,19 +163,20 @@ def test_weights_are_checked_key_by_key(tmp_path, edit, expected):
     _refused(lambda: load_pairwise(path), str(path), expected)
 
 
-def test_nonfinite_weights_load_only_when_allowed(tmp_path, capsys):
+def test_nonfinite_weights_load_only_when_allowed(tmp_path, two_photos, capsys):
     def poison(s):
-        s["enc_norm.weight"] = s["enc_norm.weight"].clone()
-        s["enc_norm.weight"][0] = float("inf")
+        s["mask_token"] = s["mask_token"].clone()  # used in pretraining only: inference stays finite
+        s["mask_token"].view(-1)[0] = float("inf")
 
     path = _official(tmp_path, state_edit=poison)
-    _refused(lambda: load_pairwise(path), "'enc_norm.weight' holds 1 NaN/inf value(s)", "--allow-nonfinite")
+    _refused(lambda: load_pairwise(path), "'mask_token' holds 1 NaN/inf value(s)", "--allow-nonfinite")
     with allow_nonfinite_weights():
         net = load_pairwise(path)
-    assert torch.isinf(net.enc_norm.weight).sum() == 1
-    assert main(["info", str(path)]) == 2
-    assert "--allow-nonfinite" in capsys.readouterr().err
-    assert main(["--allow-nonfinite", "info", str(path)]) == 0
+    assert torch.isinf(net.mask_token).sum() == 1
+    args = ["reconstruct", str(two_photos), "--checkpoint", str(path), "--size", "64", "--quiet"]
+    assert main([*args, "--out", str(tmp_path / "refused")]) == 2
+    assert "--allow-nonfinite" in capsys.readouterr().err and not (tmp_path / "refused").exists()
+    assert main(["--allow-nonfinite", *args, "--out", str(tmp_path / "out")]) == 0
 
 
 # --- images ---------------------------------------------------------------------------------------
