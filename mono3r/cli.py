@@ -160,6 +160,13 @@ def _cmd_eval(args) -> int:
 
     model = load_model(args.checkpoint, args.mono)
     optimize_for_cpu_inference_(model)  # evaluation runs on CPU
+    # --baseline: "dust3r" (the same weights, refinement off; the default), "none", or checkpoints
+    given = args.baseline or ["dust3r"]
+    baselines = {}
+    for b in given:
+        if b not in ("dust3r", "none"):
+            baselines[b] = load_model(b)
+            optimize_for_cpu_inference_(baselines[b])
     # An eval folder is resumable on purpose (finished sequences are kept): locked, not swapped.
     with folder_lock(args.out):
         summary = evaluate(
@@ -167,7 +174,10 @@ def _cmd_eval(args) -> int:
             args.root,
             model,
             args.out,
-            baseline=None if args.baseline == "none" else args.baseline,
+            baseline="dust3r" if "dust3r" in given else None,
+            name=args.checkpoint,
+            baselines=baselines,
+            classical=tuple(args.methods or ()),
             n_frames=args.frames,
             seed=args.seed,
             size=args.size,
@@ -421,24 +431,31 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--benchmark",
         required=True,
-        choices=["synthetic", "7scenes", "nrgbd", "dtu", "eth3d", "tnt"],
-        help="which benchmark (synthetic needs no --root)",
+        choices=["synthetic", "synthetic-heldout", "7scenes", "nrgbd", "dtu", "eth3d", "tnt"],
+        help="which benchmark (synthetic and synthetic-heldout need no --root; synthetic-heldout: 36 fixed "
+        "sequences of 10 views from the evaluation seeds, a third dominated by textureless or repetitive surfaces)",
     )
     ev.add_argument("--root", help="dataset root (not needed for synthetic)")
     ev.add_argument("--checkpoint", default="mono3r-mini", help="model to evaluate (default: the shipped mono3r-mini)")
     ev.add_argument("--mono", help="MoGe model.pt (with a DUSt3R checkpoint)")
     ev.add_argument(
         "--baseline",
-        choices=["dust3r", "none"],
-        default="dust3r",
-        help="dust3r: also score the same weights' pairwise branch, refinement off (default dust3r)",
+        action="append",
+        help="repeatable: a checkpoint to score beside the model (e.g. dust3r-mini, its fair pairwise-only "
+        "baseline; the Δ row is taken against the first), 'dust3r' (the same weights, refinement off) or 'none'; "
+        "default: dust3r",
+    )
+    ev.add_argument(
+        "--methods", action="append", choices=["colmap"], help="classical methods to add (repeatable): colmap"
     )
     ev.add_argument("--out", required=True, help="results folder (resumable: finished sequences are kept)")
     ev.add_argument("--frames", type=_int_at_least(2), default=10, help="frames per sequence (default 10)")
     ev.add_argument("--seed", type=int, default=0, help="seed of the frame sampling (default 0)")
     ev.add_argument("--size", type=int, default=224, help="image size (default 224)")
     ev.add_argument("--iters", type=_int_at_least(1), default=14, help="global-alignment iterations (default 14)")
-    ev.add_argument("--max-sequences", type=_int_at_least(1), help="evaluate only the first N sequences")
+    ev.add_argument(
+        "--limit", "--max-sequences", dest="max_sequences", type=_int_at_least(1), help="only the first K sequences"
+    )
     ev.add_argument("--pose", choices=["align", "pnp"], default="align", help="cameras from alignment or PnP")
     ev.add_argument("--quiet", action="store_true", help="no progress bars")
     ev.set_defaults(func=_cmd_eval)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 
 import numpy as np
@@ -10,6 +11,7 @@ from conftest import parity_file, tiny_checkpoint_args
 
 from mono3r.data.synthetic import intrinsics, look_at, make_scene, render_view
 from mono3r.eval.benchmarks import KINECT_K, load_7scenes, load_nrgbd, sample_frames, write_7scenes, write_nrgbd
+from mono3r.eval.runner import _folder
 
 
 def _views(h, w, K, n=3, seed=2):
@@ -90,21 +92,23 @@ def test_eval_synthetic_end_to_end(tmp_path, capsys):
     ]
     assert main(args) == 0
     table = (tmp_path / "summary.md").read_text().splitlines()
-    assert table[0].startswith("| Dataset | Method | mAA30") and len(table) == 5  # header, rule, 2 methods, Δ
-    per = {m: sorted((tmp_path / m).glob("*.json")) for m in ("mono3r", "dust3r")}
+    assert table[0].startswith("| Dataset | Method | mAA30") and table[4].startswith("| synthetic | Δ |")
+    ck = tiny_checkpoint_args()[1]  # rows are named by the checkpoint as given
+    names = {"mono3r": ck, "dust3r": f"{ck} (refinement off)"}
+    per = {m: sorted((tmp_path / _folder(n)).glob("*.json")) for m, n in names.items()}
     assert all(len(v) == 2 for v in per.values())
     frames = json.loads((tmp_path / "frames" / "indoor-textureless.json").read_text())
     assert len(frames["frame_ids"]) == 3 and frames["seed"] == 0
     # the Δ row is computed from the per-sequence files
     mean = {m: np.mean([json.loads(f.read_text())["metrics"]["acc_mean"] for f in fs]) for m, fs in per.items()}
-    rows = {r.split(",")[1]: r.split(",") for r in (tmp_path / "summary.csv").read_text().splitlines()[1:]}
-    col = (tmp_path / "summary.csv").read_text().splitlines()[0].split(",").index("acc_mean")
-    assert abs(float(rows["Δ"][col]) - (mean["mono3r"] - mean["dust3r"])) < 1e-6
+    rows = {r["method"]: r for r in csv.DictReader(open(tmp_path / "summary.csv"))}
+    assert set(rows) == {*names.values(), "Δ"}
+    assert abs(float(rows["Δ"]["acc_mean"]) - (mean["mono3r"] - mean["dust3r"])) < 1e-6
     # resumable: a finished sequence is not recomputed
     stamp = per["mono3r"][0].stat().st_mtime_ns
     assert main(args) == 0
     assert per["mono3r"][0].stat().st_mtime_ns == stamp
-    assert "Ours (Mono3R)" in capsys.readouterr().out
+    assert "Depth AbsRel by surface class" in capsys.readouterr().out
 
 
 def test_nrgbd_scenes_keep_their_own_intrinsics(tmp_path):

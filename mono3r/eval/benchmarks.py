@@ -346,37 +346,76 @@ SYNTHETIC_SEQUENCES = [
 ]
 
 
+def _synthetic_sequence(name: str, kind: str, n_frames: int, size, seed: int, difficulty) -> Sequence:
+    """A rendered sequence; frames are rendered once, when the sequence is first read."""
+    from ..data.synthetic import render_scene
+
+    cache: list = []
+
+    def frame(i: int) -> dict:
+        if not cache:
+            cache.extend(render_scene(kind, n_views=n_frames, size=size, seed=seed, difficulty=difficulty))
+        v = cache[i]
+        return {
+            "image": v.image,
+            "depth": v.depth.astype(np.float64),
+            "valid": v.valid,
+            "K": v.K,
+            "cam2world": v.cam2world,
+            "labels": v.labels,
+        }
+
+    return Sequence(name, [Frame(f"{i:03d}", lambda i=i: frame(i)) for i in range(n_frames)])
+
+
 def load_synthetic(
     root=None, n_sequences: int | None = None, n_frames: int = 10, size=(224, 224), seed: int = 0
 ) -> list[Sequence]:
     """Synthetic sequences (``root`` unused): textureless, repetitive, thin-structure, outdoor."""
-    from ..data.synthetic import Difficulty, render_scene
+    from ..data.synthetic import Difficulty
 
     out = []
     for k, (name, kind, mix) in enumerate(SYNTHETIC_SEQUENCES[: n_sequences or len(SYNTHETIC_SEQUENCES)]):
         diff = Difficulty(texture_mix=mix, thin_structures=3 if "thin" in name else 1)
-        views = render_scene(kind, n_views=n_frames, size=size, seed=seed + k, difficulty=diff)
-        frames = [
-            Frame(
-                f"{i:03d}",
-                (
-                    lambda v=v: {
-                        "image": v.image,
-                        "depth": v.depth.astype(np.float64),
-                        "valid": v.valid,
-                        "K": v.K,
-                        "cam2world": v.cam2world,
-                    }
-                ),
-            )
-            for i, v in enumerate(views)
-        ]
-        out.append(Sequence(name, frames))
+        out.append(_synthetic_sequence(name, kind, n_frames, size, seed + k, diff))
+    return out
+
+
+# The held-out benchmark: fixed, so figures compare across commits. 36 sequences of 10 views,
+# seeds HELDOUT_FIRST_SEED + k from the evaluation split; kinds cycle indoor / object / outdoor;
+# every third scene is dominated by textureless (k % 6 == 0) or repetitive (k % 6 == 3)
+# surfaces; the others draw their texture mix, lighting and thin structures from their seed.
+HELDOUT_SEQUENCES = 36
+HELDOUT_FIRST_SEED = 901_000
+HELDOUT_DOMINATED = {
+    0: ("textureless", {"none": 0.75, "weak": 0.25}),
+    3: ("repetitive", {"repetitive": 0.75, "rich": 0.25}),
+}
+
+
+def load_synthetic_heldout(
+    root=None, n_frames: int = 10, size=(224, 224), n_sequences: int | None = None
+) -> list[Sequence]:
+    """``--benchmark synthetic-heldout`` (``root`` unused): see :data:`HELDOUT_SEQUENCES`."""
+    from ..data.synthetic import Difficulty, random_difficulty
+
+    out = []
+    for k in range(n_sequences or HELDOUT_SEQUENCES):
+        seed = HELDOUT_FIRST_SEED + k
+        kind = ("indoor", "object", "outdoor")[k % 3]
+        dominated = HELDOUT_DOMINATED.get(k % 6)
+        if dominated is not None:
+            label, mix = dominated
+            diff = Difficulty(texture_mix=mix, thin_structures=1)
+        else:
+            label, diff = "mixed", random_difficulty(seed)
+        out.append(_synthetic_sequence(f"{k:02d}-{kind}-{label}", kind, n_frames, size, seed, diff))
     return out
 
 
 LOADERS = {
     "synthetic": load_synthetic,
+    "synthetic-heldout": load_synthetic_heldout,
     "7scenes": load_7scenes,
     "nrgbd": load_nrgbd,
     "dtu": load_dtu,

@@ -19,7 +19,7 @@ import torch
 from ..data.splits import EVAL
 from ..data.synthetic import SyntheticView, random_difficulty, render_scene
 from ..multiview import global_align, make_pairs, run_pairs
-from .metrics import pose_metrics
+from .metrics import median_scale, pose_metrics
 
 KINDS = ("indoor", "object", "outdoor")
 
@@ -38,7 +38,7 @@ def heldout_scenes(n: int, n_views: int, first_seed: int = EVAL.start, kinds=KIN
 def median_scaled_absrel(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
     """AbsRel ``mean |s d - d*| / d*`` with ``s = median(d*) / median(d)`` over valid pixels."""
     p, g = pred[valid].astype(np.float64), gt[valid].astype(np.float64)
-    s = np.median(g) / max(np.median(p), 1e-12)
+    s = median_scale(p, g, np.ones(len(p), bool))
     return float(np.mean(np.abs(s * p - g) / g))
 
 

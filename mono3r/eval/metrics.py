@@ -73,10 +73,24 @@ def mean_average_accuracy(err: np.ndarray, max_threshold: int = 30, variant: str
 
 
 def pose_metrics(
-    pred_c2w, gt_c2w, translation: str = "camera_i", thresholds=(5, 10, 15), maa_variant: str = "numpy"
+    pred_c2w,
+    gt_c2w,
+    translation: str = "camera_i",
+    thresholds=(5, 10, 15),
+    maa_variant: str = "numpy",
+    registered=None,
 ) -> dict:
-    """RRA@τ, RTA@τ and mAA@30 of predicted vs ground-truth ``(N, 4, 4)`` camera-to-world poses."""
+    """RRA@τ, RTA@τ and mAA@30 of predicted vs ground-truth ``(N, 4, 4)`` camera-to-world poses.
+    ``registered (N,)`` bool: a method's failures (e.g. views COLMAP could not register); every
+    pair with such a view counts as 180° off in rotation and translation."""
+    if registered is not None:
+        registered = np.asarray(registered, bool)
+        pred_c2w = np.where(registered[:, None, None], np.asarray(pred_c2w, dtype=np.float64), np.eye(4))
     rot, trans = relative_pose_errors(pred_c2w, gt_c2w, translation)
+    if registered is not None:
+        i, j = np.triu_indices(len(registered), 1)  # combinations order, as relative_pose_errors
+        failed = ~(registered[i] & registered[j])
+        rot, trans = np.where(failed, 180.0, rot), np.where(failed, 180.0, trans)
     out = {}
     for t in thresholds:
         out[f"RRA@{t}"] = float(np.mean(rot < t))
@@ -268,3 +282,38 @@ def spann3r_normalize(pred_cam1, gt_world, gt_c2w, valid):
     pr_s[..., 2] += gz
     to_world = lambda x: x @ c2w0[:3, :3].T + c2w0[:3, 3]  # noqa: E731
     return to_world(pr_s), to_world(gt_s), {"gt_shift_z": gz, "pred_shift_z": pz, "gt_scale": gs, "pred_scale": ps}
+
+
+# Surface classes of the synthetic scenes' labels (mono3r.data.synthetic.SURFACE_CLASSES), by name.
+REGION_CLASSES = {"rich": 1, "weak": 2, "textureless": 3, "repetitive": 4, "thin": 5}
+
+
+def median_scale(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
+    """``s = median(gt) / median(pred)`` over the valid pixels: per-view median scaling."""
+    return float(np.median(gt[valid]) / max(float(np.median(pred[valid])), 1e-12))
+
+
+def region_depth_metrics(pred_depth, gt_depth, valid, labels=None) -> dict:
+    """Depth AbsRel and δ<1.25 per surface class and overall (``absrel@rich`` ... ``absrel@all``,
+    ``delta@...``), after per-view median scaling (the scale from all valid pixels of the view).
+
+    Inputs ``(V, H, W)``; ``labels`` holds :data:`REGION_CLASSES` values (None: ``@all`` only).
+    Pixels of a class are pooled over the views; a class with no pixel is NaN.
+    """
+    pred = np.asarray(pred_depth, dtype=np.float64)
+    gt = np.asarray(gt_depth, dtype=np.float64)
+    valid = np.asarray(valid, bool) & (gt > 0) & np.isfinite(pred)
+    scaled = np.zeros_like(pred)
+    for v in range(len(pred)):
+        if valid[v].any():
+            scaled[v] = median_scale(pred[v], gt[v], valid[v]) * pred[v]
+    rel = np.abs(scaled - gt) / np.where(gt > 0, gt, 1.0)
+    ratio = np.maximum(scaled / np.where(gt > 0, gt, 1.0), gt / np.where(scaled > 0, scaled, 1e-12))
+    regions = {"all": valid}
+    for name, cls in REGION_CLASSES.items():
+        regions[name] = valid & (np.asarray(labels) == cls) if labels is not None else np.zeros_like(valid)
+    out = {}
+    for name, sel in regions.items():
+        out[f"absrel@{name}"] = float(rel[sel].mean()) if sel.any() else float("nan")
+        out[f"delta@{name}"] = float((ratio[sel] < 1.25).mean()) if sel.any() else float("nan")
+    return out

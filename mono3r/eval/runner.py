@@ -29,7 +29,7 @@ from ..io.images import preprocess_geometry, to_tensor
 from ..models import Mono3R
 from ..multiview import global_align, make_pairs, run_pairs
 from .benchmarks import LOADERS, sample_frames
-from .metrics import pointcloud_metrics, pose_metrics
+from .metrics import align_sim3, pointcloud_metrics, pose_metrics, region_depth_metrics
 
 COLUMNS = [
     "mAA@30",
@@ -44,6 +44,8 @@ COLUMNS = [
     "comp_mean",
     "comp_med",
 ]
+REGIONS = ["rich", "weak", "textureless", "repetitive", "thin", "all"]
+ALL_COLUMNS = COLUMNS + [f"absrel@{k}" for k in REGIONS] + [f"delta@{k}" for k in REGIONS] + ["registered"]
 HEADERS = [
     "mAA30↑",
     "RRA5↑",
@@ -76,7 +78,11 @@ def prepare_frame(frame: dict, size: int):
     K[0, 2] -= l
     K[1, 2] -= t
     world = depth_to_world(depth, K, frame["cam2world"])
-    return x, {"depth": depth, "valid": valid & (depth > 0), "world": world, "cam2world": frame["cam2world"], "K": K}
+    gt = {"depth": depth, "valid": valid & (depth > 0), "world": world, "cam2world": frame["cam2world"], "K": K}
+    if frame.get("labels") is not None:
+        labels = np.asarray(PIL.Image.fromarray(frame["labels"].astype(np.uint8)).resize((nw, nh), PIL.Image.NEAREST))
+        gt["labels"] = labels[t:b, l:r]
+    return x, gt
 
 
 def run_method(
@@ -102,7 +108,54 @@ def run_method(
         metrics.update(pointcloud_metrics(res.pts3d.numpy(), np.stack([g["world"] for g in gt]), valid))
     else:  # pose-only benchmarks (no per-frame depth)
         metrics.update({k: float("nan") for k in ("acc_mean", "acc_med", "comp_mean", "comp_med")})
+    metrics.update(_region_metrics(res.depth.numpy(), gt, valid))
+    metrics["registered"] = 1.0  # every view gets a camera
     return {"metrics": metrics, "time_s": elapsed, "alignment_loss": res.history[-1]["loss"]}
+
+
+def _region_metrics(pred_depth, gt: list[dict], valid) -> dict:
+    labels = np.stack([g["labels"] for g in gt]) if all("labels" in g for g in gt) else None
+    return region_depth_metrics(pred_depth, np.stack([g["depth"] for g in gt]), valid, labels)
+
+
+def run_colmap(images: torch.Tensor, gt: list[dict]) -> dict:
+    """The classical anchor on the same frames: pycolmap's SIFT, exhaustive matching and
+    incremental mapping. Views it does not register count as failures (180° in every pair they
+    are in). Acc/Comp: its sparse points after the Sim(3) of its camera centres onto the true
+    ones (needs 3 registered views), nearest-neighbour distances both ways; no dense depth."""
+    from .colmap_method import colmap_reconstruct
+
+    t0 = time.perf_counter()
+    rgb = ((images.permute(0, 2, 3, 1).numpy() + 1) * 127.5).round().clip(0, 255).astype(np.uint8)
+    c2w, registered, points = colmap_reconstruct(rgb)
+    elapsed = time.perf_counter() - t0
+    gt_c2w = np.stack([g["cam2world"] for g in gt])
+    metrics = pose_metrics(c2w, gt_c2w, registered=registered)
+    metrics.update(sparse_pointcloud_metrics(c2w, registered, points, gt))
+    metrics.update({f"{m}@{k}": float("nan") for m in ("absrel", "delta") for k in REGIONS})  # no dense depth
+    metrics["registered"] = float(registered.mean())
+    return {"metrics": metrics, "time_s": elapsed, "registered": registered.tolist(), "points": len(points)}
+
+
+def sparse_pointcloud_metrics(c2w, registered, points, gt: list[dict]) -> dict:
+    from scipy.spatial import cKDTree
+
+    nan = {k: float("nan") for k in ("acc_mean", "acc_med", "comp_mean", "comp_med")}
+    valid = np.stack([g["valid"] for g in gt])
+    if registered.sum() < 3 or len(points) == 0 or valid.sum() < 3:
+        return nan
+    true_c = np.stack([g["cam2world"][:3, 3] for g in gt])[registered]
+    s, R, t = align_sim3(c2w[registered, :3, 3], true_c)
+    pts = s * points @ R.T + t
+    truth = np.stack([g["world"] for g in gt])[valid]
+    acc = cKDTree(truth).query(pts)[0]
+    comp = cKDTree(pts).query(truth)[0]
+    return {
+        "acc_mean": float(acc.mean()),
+        "acc_med": float(np.median(acc)),
+        "comp_mean": float(comp.mean()),
+        "comp_med": float(np.median(comp)),
+    }
 
 
 def evaluate(
@@ -120,27 +173,46 @@ def evaluate(
     progress: bool = True,
     loader_kwargs: dict | None = None,
     pose: str = "align",
+    name: str | None = None,
+    baselines: dict | None = None,
+    classical: tuple[str, ...] = (),
 ) -> dict:
-    """Evaluate ``model`` (Mono3R or a pairwise net) on a benchmark; returns the summary."""
+    """Evaluate ``model`` (Mono3R or a pairwise net) on a benchmark; returns the summary.
+
+    Methods (each a row, named as given): ``model`` as ``name`` (default ``mono3r`` / ``dust3r``);
+    with ``baseline="dust3r"`` a Mono3R model's own pairwise branch, refinement off (``NAME
+    (refinement off)``, or ``dust3r`` under the default name); every model of ``baselines``
+    (``{name: model}``, e.g. a separately trained DUSt3R-mini); and ``classical`` methods
+    (``"colmap"``). The Δ row is ``model`` minus the first of ``baselines``, else minus the
+    refinement-off row."""
     if benchmark not in LOADERS:
         raise ValueError(f"unknown benchmark {benchmark!r}: expected one of {sorted(LOADERS)}")
     out = Path(out)
     t_start = time.perf_counter()
     kwargs = dict(loader_kwargs or {})
-    if benchmark == "synthetic":
+    if benchmark in ("synthetic", "synthetic-heldout"):
         kwargs.setdefault("n_frames", n_frames)
         kwargs.setdefault("n_sequences", max_sequences)
     sequences = LOADERS[benchmark](root, **kwargs)[:max_sequences]
     methods = {}
-    if isinstance(model, Mono3R):
-        methods["mono3r"] = model
-        if baseline == "dust3r":
-            methods["dust3r"] = model.pairwise
-    else:
-        methods["dust3r"] = model
+    main = name or ("mono3r" if isinstance(model, Mono3R) else "dust3r")
+    methods[main] = model
+    off = None
+    if isinstance(model, Mono3R) and baseline == "dust3r":
+        off = "dust3r" if name is None else f"{main} (refinement off)"
+        methods[off] = model.pairwise
+    for b_name, b_model in (baselines or {}).items():
+        if b_name in methods:
+            raise ValueError(f"baseline name {b_name!r} is used twice")
+        methods[b_name] = b_model
+    for c in classical:
+        if c != "colmap":
+            raise ValueError(f"--methods {c!r}: the classical method available is 'colmap'")
+        methods["colmap"] = "colmap"
+    reference = next(iter(baselines)) if baselines else off
     for seq in tqdm(sequences, desc=f"eval {benchmark}", disable=not progress, unit="seq"):
         safe = seq.name.replace("/", "__")
-        todo = {m: net for m, net in methods.items() if not (out / m / f"{safe}.json").is_file()}
+        todo = {m: net for m, net in methods.items() if not (out / _folder(m) / f"{safe}.json").is_file()}
         if not todo:
             continue
         ids = sample_frames(len(seq.frames), n_frames, seed, seq.name)
@@ -155,42 +227,59 @@ def evaluate(
         prepared = [prepare_frame(seq.frames[i].load(), size) for i in ids]
         images = torch.cat([p[0] for p in prepared])
         gt = [p[1] for p in prepared]
-        for name, net in todo.items():
-            # bars inside each sequence too: per batch of pairs, per alignment iteration
-            r = run_method(net, images, gt, iters, graph, progress=progress, pose=pose)
-            r.update(sequence=seq.name, method=name, frame_ids=ids, units=seq.units)
-            atomic_write(out / name / f"{safe}.json", lambda t, r=r: Path(t).write_text(json.dumps(r, indent=2)))
-    summary = summarize(out, list(methods), benchmark)
+        for m, net in todo.items():
+            if isinstance(net, str):  # a classical method
+                r = run_colmap(images, gt)
+            else:
+                # bars inside each sequence too: per batch of pairs, per alignment iteration
+                r = run_method(net, images, gt, iters, graph, progress=progress, pose=pose)
+            r.update(sequence=seq.name, method=m, frame_ids=ids, units=seq.units)
+            atomic_write(out / _folder(m) / f"{safe}.json", lambda t, r=r: Path(t).write_text(json.dumps(r, indent=2)))
+    summary = summarize(out, list(methods), benchmark, main, reference)
     summary["total_time_s"] = time.perf_counter() - t_start
     return summary
 
 
-def summarize(out, methods: list[str], benchmark: str) -> dict:
-    """Mean metrics per method from the per-sequence files; writes summary.md and summary.csv."""
+def _folder(method: str) -> str:
+    """The per-sequence results folder of a method (its name, made a safe folder name)."""
+    return "".join(ch if ch.isalnum() or ch in "-_.() " else "_" for ch in method).strip(" .") or "_"
+
+
+def summarize(out, methods: list[str], benchmark: str, main: str | None = None, reference: str | None = None) -> dict:
+    """Mean metrics per method from the per-sequence files; writes summary.md and summary.csv
+    (one row per method, ``method`` as named, then the Δ row: ``main`` minus ``reference``)."""
     out = Path(out)
     rows = {}
     for m in methods:
-        files = sorted((out / m).glob("*.json"))
+        files = sorted((out / _folder(m)).glob("*.json"))
         if not files:
             continue
         per = [json.loads(f.read_text())["metrics"] for f in files]
-        rows[m] = {
-            c: float(np.nanmean([p[c] for p in per])) if not all(np.isnan(p[c]) for p in per) else float("nan")
-            for c in COLUMNS
-        }
+        rows[m] = {c: _mean(p.get(c, float("nan")) for p in per) for c in ALL_COLUMNS}
         rows[m]["sequences"] = len(per)
-    if "mono3r" in rows and "dust3r" in rows:
-        rows["Δ"] = {c: rows["mono3r"][c] - rows["dust3r"][c] for c in COLUMNS}
+    if main in rows and reference in rows:
+        rows["Δ"] = {c: rows[main][c] - rows[reference][c] for c in ALL_COLUMNS}
     md = [f"| Dataset | Method | {' | '.join(HEADERS)} |", "|" + "---|" * (len(HEADERS) + 2)]
     names = {"dust3r": "DUSt3R", "mono3r": "Ours (Mono3R)", "Δ": "Δ"}
     for m, r in rows.items():
         fmt = (lambda v: f"{v:+.3f}") if m == "Δ" else (lambda v: f"{v:.3f}")
         md.append(f"| {benchmark} | {names.get(m, m)} | " + " | ".join(fmt(r[c]) for c in COLUMNS) + " |")
+    if any(not np.isnan(r["absrel@all"]) for r in rows.values()):
+        md += ["", "Depth AbsRel by surface class (per-view median scaling; lower is better)", ""]
+        md += ["| Method | " + " | ".join(REGIONS) + " |", "|---|" + "---|" * len(REGIONS)]
+        for m, r in rows.items():
+            fmt = (lambda v: f"{v:+.4f}") if m == "Δ" else (lambda v: f"{v:.4f}")
+            md.append(f"| {names.get(m, m)} | " + " | ".join(fmt(r[f"absrel@{k}"]) for k in REGIONS) + " |")
     atomic_write(out / "summary.md", lambda t: Path(t).write_text("\n".join(md) + "\n"))
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["dataset", "method", *COLUMNS])
+    w.writerow(["dataset", "method", *ALL_COLUMNS, "sequences"])
     for m, r in rows.items():
-        w.writerow([benchmark, m, *(f"{r[c]:.6f}" for c in COLUMNS)])
+        w.writerow([benchmark, m, *(f"{r[c]:.6f}" for c in ALL_COLUMNS), r.get("sequences", "")])
     atomic_write(out / "summary.csv", lambda t: Path(t).write_text(buf.getvalue()))
     return {"benchmark": benchmark, "rows": rows}
+
+
+def _mean(values) -> float:
+    v = np.array(list(values), dtype=np.float64)
+    return float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
