@@ -66,14 +66,15 @@ def pair_bytes(h: int, w: int) -> int:
 def run_pairs(
     model: PairwiseNet | Mono3R | StagedModel,
     images: torch.Tensor,
-    pairs: list[tuple[int, int]],
+    pairs: list[tuple[int, int]] | Callable[[PairwiseEncoding], list[tuple[int, int]]],
     batch_size: int = 2,
     device: str | torch.device = "cpu",
     dtype: str | None = None,
     progress: bool = True,
     timings: dict | None = None,
 ) -> PairPredictions:
-    """``images (V, 3, H, W)`` in ``[-1, 1]`` -> predictions for ``pairs`` (list of (i, j)).
+    """``images (V, 3, H, W)`` in ``[-1, 1]`` -> predictions for ``pairs`` (list of (i, j)), or
+    for the pairs ``pairs(encoding)`` returns once every image is encoded (a retrieval graph).
 
     The pairs are decoded with large activations kept in the heap
     (:func:`~mono3r.models.memory.activations_in_heap`)."""
@@ -119,6 +120,8 @@ def run_pairs(
         pairwise.release_encoder_()
         return_memory_to_os()
     timings["encode"] = time.perf_counter() - t0
+    if callable(pairs):
+        pairs = pairs(encoding)
     if staged and model.prepare_decode is not None:
         t0 = time.perf_counter()
         with weights_in_own_pages():

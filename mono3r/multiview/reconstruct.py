@@ -16,7 +16,7 @@ from ..models.cpu_inference import WINOGRAD_MIN_CHANNELS, optimize_for_cpu_infer
 from ..models.layers.precision import cpu_has_native, half_precision_compute
 from .align import global_align
 from .inference import StagedModel, pair_bytes, run_pairs
-from .pairs import make_pairs, max_images_for
+from .pairs import image_descriptors, is_retrieval, make_pairs, max_images_for, retrieval_pairs
 
 
 def load_model(checkpoint, mono=None) -> PairwiseNet | Mono3R:
@@ -235,13 +235,22 @@ def reconstruct(
         raise ValueError(f"reconstruction needs at least 2 images, got {len(views)}")
     views, cropped = _common_crop(views)
     timings["load images"] = time.perf_counter() - t0
-    pairs = make_pairs(len(views), graph)
     h, w = views[0].img.shape[-2:]
+    if is_retrieval(graph):
+        k = int(graph.split("-")[1])
+
+        def pairs(encoding):  # once every image is encoded: from the encoder's descriptors
+            return retrieval_pairs(image_descriptors(encoding.tokens), k)
+
+        n_pairs = 2 * (k + 1) * len(views)  # at most: k neighbours + a tree edge per image, each way
+    else:
+        pairs = make_pairs(len(views), graph)
+        n_pairs = len(pairs)
     budget = (memory_gb if memory_gb is not None else _available_gb()) * 1e9
-    if len(pairs) * pair_bytes(h, w) > 0.6 * budget:
-        allowed = max_images_for(graph, int(0.6 * budget / pair_bytes(h, w)))
+    if n_pairs * pair_bytes(h, w) > 0.6 * budget:
+        allowed = max_images_for(graph, int(0.6 * budget / pair_bytes(h, w))) if not is_retrieval(graph) else "fewer"
         raise MemoryError(
-            f"{len(pairs)} pairs of {h}x{w} need about {len(pairs) * pair_bytes(h, w) / 1e9:.1f} GB; with "
+            f"{n_pairs} pairs of {h}x{w} need about {n_pairs * pair_bytes(h, w) / 1e9:.1f} GB; with "
             f"{budget / 1e9:.1f} GB the '{graph}' graph allows about {allowed} images (try swin-5 or logwin-3)"
         )
     images = torch.cat([v.img for v in views])
@@ -271,7 +280,7 @@ def reconstruct(
         photo_from_network=np.stack([v.photo_from_network for v in views]),
         photo_hw=np.array([v.original_hw for v in views], dtype=np.int64),
         info={
-            "pairs": len(pairs),
+            "pairs": len(pred.edges),
             "graph": graph,
             "size": size,
             "cropped_to_common_size": cropped,
