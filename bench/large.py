@@ -5,10 +5,11 @@
 An indoor video trajectory of N views is rendered (``mono3r.data.synthetic``, an evaluation
 seed); the pairs of the graph get DUSt3R-layout pointmaps from the true depth and poses, each
 pair in its own random scale, with noise of ``--noise`` times the depth. The alignment runs in a
-child process of its own, so its peak resident memory is its own. Prints the pairs, the bytes
-of the predictions, the peak RSS of the child (with the predictions in it) and how much the
-alignment added, the time per pair, and the mean relative rotation and focal errors against
-the truth; the last line is::
+child process of its own whose peak resident memory (VmHWM) is reset just before it, so the
+peak is the alignment's. Prints the pairs, the bytes of the predictions, that peak (the
+predictions and the Python process included) and how much the alignment added to the RSS
+before it, the time per pair, and the mean relative rotation and focal errors against the
+truth; the last line is::
 
     views=N pairs=E align_s=T peak_rss_gb=R relrot_deg=X
 """
@@ -17,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import time
@@ -26,12 +26,18 @@ import numpy as np
 import torch
 
 
-def _rss_gb() -> float:
+def _status_gb(key: str) -> float:
     with open("/proc/self/status") as f:
         for line in f:
-            if line.startswith("VmRSS:"):
+            if line.startswith(key + ":"):
                 return int(line.split()[1]) / 1e6
     return float("nan")
+
+
+def _reset_peak_rss() -> None:
+    """Start the kernel's peak-RSS count (VmHWM) afresh, so it measures what follows."""
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
 
 
 def child(views: int, graph: str, size: int, iters: int, noise: float) -> dict:
@@ -56,11 +62,18 @@ def child(views: int, graph: str, size: int, iters: int, noise: float) -> dict:
     pred = PairPredictions(torch.tensor(edges), p1.float(), p2.float(), conf, conf.clone())
     del p1, p2, depth
     pred_gb = sum(t.numel() * t.element_size() for t in (pred.pts1, pred.pts2, pred.conf1, pred.conf2)) / 1e9
-    before = _rss_gb()
+    import gc
+
+    gc.collect()
+    from mono3r.models.memory import return_memory_to_os
+
+    return_memory_to_os()  # what the set-up freed goes back, so the count below is alignment's
+    before = _status_gb("VmRSS")
+    _reset_peak_rss()
     t0 = time.perf_counter()
     res = global_align(pred, n_views=views, iters=iters)
     dt = time.perf_counter() - t0
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+    peak = _status_gb("VmHWM")
     rot, _ = relative_pose_errors(res.cam2world.double().numpy(), c2w.numpy())
     f_true = K[:, 0, 0].numpy()
     f_err = np.abs(res.K[:, 0, 0].double().numpy() - f_true) / f_true

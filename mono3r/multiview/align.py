@@ -273,6 +273,10 @@ def _fit_cameras(
     return R, t, 1.0 / g, depth
 
 
+# Pixels (views x pixels per view) whose cameras are fitted together: about 160 MB of temporaries.
+CAMERA_FIT_PIXELS = 200_000
+
+
 @activations_in_heap()  # its per-iteration temporaries are 100+ MB: reuse their pages
 def global_align(
     pairs: PairPredictions,
@@ -388,10 +392,14 @@ def global_align(
     slots = _view_slots(pairs, n_views, min_conf, centre)
     total_weight = sum(float(sl.weight.sum()) for sl in slots)
     n_edges = edges.shape[0]
-    # Per slot: pa * weight (* IRLS weights): the accumulation's input and the next fit's.
-    weighted = [sl.pa * sl.weight[:, None] for sl in slots]
+    # Kept per slot across iterations: pa, the weights and the last residuals (1.5x the pair
+    # predictions in all). The IRLS-weighted points pa * w are made one view at a time, twice
+    # per iteration, instead of kept (which cost another 1x).
     resid = [torch.empty_like(sl.weight) for sl in slots]
+    irls_eps = None  # the last step 2's IRLS weights were weight / max(resid, irls_eps); None: weight
     history = []
+    per_chunk = max(1, CAMERA_FIT_PIXELS // n)
+    view_chunks = [slice(v, min(v + per_chunk, n_views)) for v in range(0, n_views, per_chunk)]
     X = world(depth, focal, R, t)
     bar = tqdm(total=iters, desc="global alignment", disable=not progress, unit="it")
     for it in range(iters + 1):
@@ -403,7 +411,10 @@ def global_align(
         moments = torch.zeros(n_edges, 4, 5, dtype=dt, device=dev)
         for v, sl in enumerate(slots):
             k = len(sl.edge)
-            moments.index_add_(0, sl.edge, (weighted[v].view(4 * k, n) @ xa[v].T).view(k, 4, 5))
+            wv = sl.weight if irls_eps is None else sl.weight / resid[v].clamp_min(irls_eps)
+            weighted = sl.pa * wv[:, None]
+            moments.index_add_(0, sl.edge, (weighted.view(4 * k, n) @ xa[v].T).view(k, 4, 5))
+            del weighted
         scales, Re, te = _edge_sims(moments)
         # Residuals in world units: |p - (s R x + t)| / s.
         G = torch.cat([scales[:, None, None] * Re, te[:, :, None]], 2)
@@ -433,28 +444,36 @@ def global_align(
         C[:, 3, 3] = 1
         Y = torch.empty(n_views, 3, n, dtype=dt, device=dev)
         W = torch.empty(n_views, n, dtype=dt, device=dev)
+        irls_eps = eps if robust else None
         for v, sl in enumerate(slots):
             k = len(sl.edge)
-            wv = sl.weight / resid[v].clamp_min(eps) if robust else sl.weight
-            torch.mul(sl.pa, wv[:, None], out=weighted[v])
-            acc = C[sl.edge].permute(1, 0, 2).reshape(4, 4 * k) @ weighted[v].view(4 * k, n)
+            wv = sl.weight if irls_eps is None else sl.weight / resid[v].clamp_min(irls_eps)
+            weighted = sl.pa * wv[:, None]
+            acc = C[sl.edge].permute(1, 0, 2).reshape(4, 4 * k) @ weighted.view(4 * k, n)
+            del weighted
             W[v] = acc[3]
             Y[v] = acc[:3] / acc[3].clamp_min(1e-12) + c[:, None]
         # 3. cameras: pose, focal and depth per view, depth eliminated in closed form (cost V*N,
         # not E*N); warm-started, so one Levenberg-Marquardt step per iteration after the first
-        R, t, f_new, d_new = _fit_cameras(
-            Y,
-            W,
-            a,
-            b,
-            R,
-            t,
-            focal,
-            5 * camera_steps if it == 0 else camera_steps,
-            fit_pose=known_cam2world is None,
-            fit_focal=known_focals is None,
-            focal_range=focal_range,
-        )
+        # Views are independent here: fitted a few at a time, the LM temporaries (some 800 bytes
+        # per pixel) stay bounded whatever the number of views.
+        fits = [
+            _fit_cameras(
+                Y[sl],
+                W[sl],
+                a[sl],
+                b[sl],
+                R[sl],
+                t[sl],
+                focal[sl],
+                5 * camera_steps if it == 0 else camera_steps,
+                fit_pose=known_cam2world is None,
+                fit_focal=known_focals is None,
+                focal_range=focal_range,
+            )
+            for sl in view_chunks
+        ]
+        R, t, f_new, d_new = (torch.cat(parts) for parts in zip(*fits))
         depth = torch.where(W > 0, d_new, depth)
         if known_focals is None:
             focal = f_new
