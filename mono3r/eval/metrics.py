@@ -1,7 +1,7 @@
 """The paper's metrics: relative pose accuracy (RRA, RTA, mAA) and point-cloud accuracy /
 completion after Sim(3) alignment. Float64 throughout.
 
-Pose conventions (``../shared/parity/metrics/README.md`` documents the public variants):
+Pose conventions (``tests/data/parity/metrics/README.md`` documents the public variants):
 - frame pairs are ``i < j`` in ``torch.combinations`` order;
 - rotation error: angle of ``R_rel,gt^T R_rel,pred`` in the quaternion form
   ``arccos(2 <q_gt, q_pred>^2 - 1)`` (no floor at zero, unlike PyTorch3D's extrapolated arccos);

@@ -41,7 +41,7 @@ _BASE = {
     "dinov2_vits14": DinoConfig(384, 12, 6),
     "dinov2_vitb14": DinoConfig(768, 12, 12),
     "dinov2_vitl14": DinoConfig(1024, 24, 16),
-    # The 96-wide, 5-block backbone of the tiny parity checkpoints in ../shared/parity/moge.
+    # The 96-wide, 5-block backbone of the tiny parity checkpoints in tests/data/parity/moge (from ../shared/parity).
     "dinov2_vitt14_parity": DinoConfig(96, 5, 4),
     # Mono3R-mini's monocular backbone (trained from scratch here, mono3r.train).
     "dinov2_vitmini14": DinoConfig(192, 6, 3),
