@@ -52,6 +52,8 @@ def _cmd_reconstruct(args) -> int:
         batch_size=args.batch_size,
         progress=not args.quiet,
     )
+    if scene is None:  # torchrun, a rank other than 0: its pairs went to rank 0, which writes
+        return 0
     t1 = time.perf_counter()
     with output_folder(args.out, args.overwrite) as tmp:
         written = export_all(scene, tmp, depth_photo_size=args.depth_photo_size)

@@ -11,6 +11,7 @@ pair: both pointmaps and confidences, float32.
 from __future__ import annotations
 
 import contextlib
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -160,3 +161,54 @@ def run_pairs(
             out.conf1[sl], out.conf2[sl] = res.conf1.float().cpu(), res.conf2.float().cpu()
     timings["decode"] = time.perf_counter() - t0
     return out
+
+
+def distributed_world() -> tuple[int, int]:
+    """``(rank, world size)`` of a torchrun launch (``(0, 1)`` otherwise)."""
+    return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def run_pairs_distributed(model, images: torch.Tensor, pairs, **kwargs) -> PairPredictions | None:
+    """:func:`run_pairs` with the pairs split over the ranks of a torchrun launch (gloo on CPU,
+    nccl on CUDA): each rank predicts a contiguous share, rank 0 gathers them all in pair order
+    and returns them; the other ranks return None. Every rank computes the per-image work
+    (monocular branch, encodings) itself. One process: :func:`run_pairs` unchanged."""
+    rank, world = distributed_world()
+    if world == 1:
+        return run_pairs(model, images, pairs, **kwargs)
+    import torch.distributed as dist
+
+    device = torch.device(kwargs.get("device", "cpu"))
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+
+    def share(all_pairs):
+        k, r = divmod(len(all_pairs), world)
+        bounds = [i * k + min(i, r) for i in range(world + 1)]
+        return all_pairs[bounds[rank] : bounds[rank + 1]], bounds
+
+    bounds = []
+
+    def mine(encoding):  # a retrieval graph is only known once the images are encoded
+        all_pairs = pairs(encoding) if callable(pairs) else pairs
+        part, b = share(all_pairs)
+        bounds[:] = b
+        return part
+
+    pred = run_pairs(model, images, mine, **kwargs)
+    e_max = max(b - a for a, b in zip(bounds[:-1], bounds[1:]))
+    fields = ("pts1", "pts2", "conf1", "conf2")
+    gathered = {}
+    for name in (*fields, "edges"):
+        t = getattr(pred, name)
+        padded = torch.zeros((e_max, *t.shape[1:]), dtype=t.dtype)
+        padded[: len(t)] = t
+        if device.type == "cuda":
+            padded = padded.to(device)
+        parts = [torch.empty_like(padded) for _ in range(world)] if rank == 0 else None
+        dist.gather(padded, parts, dst=0)
+        if rank == 0:
+            gathered[name] = torch.cat([p[: b - a].cpu() for p, a, b in zip(parts, bounds[:-1], bounds[1:])])
+    if rank != 0:
+        return None
+    return PairPredictions(edges=gathered["edges"], **{k: gathered[k] for k in fields})

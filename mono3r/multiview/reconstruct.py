@@ -15,7 +15,7 @@ from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
 from ..models.cpu_inference import WINOGRAD_MIN_CHANNELS, optimize_for_cpu_inference_
 from ..models.layers.precision import cpu_has_native, half_precision_compute
 from .align import global_align
-from .inference import StagedModel, pair_bytes, run_pairs
+from .inference import StagedModel, distributed_world, pair_bytes, run_pairs_distributed
 from .pairs import image_descriptors, is_retrieval, make_pairs, max_images_for, retrieval_pairs
 
 
@@ -170,8 +170,9 @@ def reconstruct(
     batch_size: int = 2,
     memory_gb: float | None = None,
     progress: bool = True,
-) -> Scene:
-    """Reconstruct a scene from images (a folder or a list of files).
+) -> Scene | None:
+    """Reconstruct a scene from images (a folder or a list of files). Under ``torchrun`` the
+    pairs are spread over the ranks; rank 0 returns the scene, the others None.
 
     A model loaded here from ``checkpoint`` is ours: it is loaded one branch at a time
     (:func:`staged_model`; peak memory is the largest branch, not the sum) and, on CPU,
@@ -255,10 +256,21 @@ def reconstruct(
         )
     images = torch.cat([v.img for v in views])
     # Weights cast to half (the staged path) compute in it outside autocast too.
+    # Under torchrun the pairs are split over the ranks; rank 0 gathers them and aligns.
+    rank, _ = distributed_world()
     with half_precision_compute(device, half):
-        pred = run_pairs(
-            model, images, pairs, batch_size=batch_size, device=device, dtype=dtype, progress=progress, timings=timings
+        pred = run_pairs_distributed(
+            model,
+            images,
+            pairs,
+            batch_size=batch_size,
+            device=device,
+            dtype=dtype,
+            progress=progress and rank == 0,
+            timings=timings,
         )
+    if pred is None:  # a rank other than 0: its share is with rank 0
+        return None
     t0 = time.perf_counter()
     res = global_align(pred, n_views=len(views), iters=iters, progress=progress)
     timings["global alignment"] = time.perf_counter() - t0
