@@ -249,13 +249,13 @@ def test_half_heads_casts_every_branch_as_it_loads(photos, monkeypatch):
         return real(m, **kwargs)
 
     preds = []
-    real_run_pairs = rec.run_pairs
+    real_run_pairs = rec.run_pairs_distributed
 
     def capture(*args, **kwargs):
         preds.append(real_run_pairs(*args, **kwargs))
         return preds[-1]
 
-    monkeypatch.setattr(rec, "run_pairs", capture)
+    monkeypatch.setattr(rec, "run_pairs_distributed", capture)
     kw = dict(checkpoint=tiny_checkpoints()["pairwise"], mono=tiny_checkpoints()["monocular"], size=64, iters=3)
     rec.reconstruct(photos, progress=False, **kw)
     monkeypatch.setattr(rec, "optimize_for_cpu_inference_", record)
