@@ -32,8 +32,8 @@ FRUSTUM_RGB = np.array([255, 140, 26])
 BACKGROUND_RGB = np.array([30, 31, 34])
 
 
-def room_scene(n_views: int = 6, size: int = 160) -> tuple[Scene, np.ndarray]:
-    """A rendered room as a reconstruction in its first camera's frame; and the floor mask."""
+def room_scene(n_views: int = 6, size: int = 160) -> Scene:
+    """A rendered room as a reconstruction in its first camera's frame, its floor painted red."""
     views = render_scene("indoor", n_views, (size, size), seed=EVAL.start + 7)
     w2c0 = np.linalg.inv(views[0].cam2world)
     pts, floor = [], []
@@ -45,8 +45,7 @@ def room_scene(n_views: int = 6, size: int = 160) -> tuple[Scene, np.ndarray]:
         floor.append((world[..., 2] < 0.05) & v.valid)  # synthetic worlds are z up, floor at z = 0
         pts.append(world @ w2c0[:3, :3].T + w2c0[:3, 3])
     floor = np.stack(floor)
-    images = np.stack([v.image for v in views]).copy()
-    painted = images.copy()
+    painted = np.stack([v.image for v in views])
     painted[floor] = [230, 20, 20]
     scene = Scene(
         names=[f"view{k}.png" for k in range(n_views)],
@@ -59,7 +58,7 @@ def room_scene(n_views: int = 6, size: int = 160) -> tuple[Scene, np.ndarray]:
         K=np.stack([v.K for v in views]),
         info={"min_conf": 1.5},
     )
-    return scene, images
+    return scene
 
 
 def screenshot(chromium: str, page: Path, out: Path, fragment: str = "") -> np.ndarray:
@@ -95,7 +94,7 @@ def main() -> int:
     a = p.parse_args()
     out = Path(a.out or tempfile.mkdtemp(prefix="viewer_check_"))
     out.mkdir(parents=True, exist_ok=True)
-    scene, _ = room_scene()
+    scene = room_scene()
     page = write_viewer(scene, out / "viewer.html")
     shot = screenshot(a.chromium, page, out / "overview.png")
     panel = np.zeros(shot.shape[:2], bool)

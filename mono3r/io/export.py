@@ -241,6 +241,11 @@ def depth_at_photo_size(scene: Scene, k: int) -> np.ndarray:
     return np.where(inside, out, 0.0).astype(np.float32)
 
 
+def _finite_depth(depth: np.ndarray) -> np.ndarray:
+    """Depth a PNG can hold: NaN/inf and negative depth (behind the camera) become 0."""
+    return np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0).clip(min=0)
+
+
 def write_depth_maps(scene: Scene, folder, photo_size: bool = False) -> Path:
     """Per view: 16-bit depth PNG (``depth = png * scale``), 8-bit confidence PNG, colour
     previews; ``depth.json`` holds each view's scale. ``photo_size``: the depth PNG on the
@@ -249,17 +254,11 @@ def write_depth_maps(scene: Scene, folder, photo_size: bool = False) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     scales = {}
     for k, stem in enumerate(unique_stems(scene.names)):
-        d = np.nan_to_num(scene.depth[k], nan=0.0, posinf=0.0, neginf=0.0).clip(min=0)
-        if photo_size:
-            full = depth_at_photo_size(scene, k)
-            full = np.nan_to_num(full, nan=0.0, posinf=0.0, neginf=0.0).clip(min=0)
-            scale = float(full.max()) / 65535 if full.max() > 0 else 1.0
-            scales[f"{stem}_depth.png"] = scale
-            _save_png(PIL.Image.fromarray(np.round(full / scale).astype(np.uint16)), folder / f"{stem}_depth.png")
-        else:
-            scale = float(d.max()) / 65535 if d.max() > 0 else 1.0
-            scales[f"{stem}_depth.png"] = scale
-            _save_png(PIL.Image.fromarray(np.round(d / scale).astype(np.uint16)), folder / f"{stem}_depth.png")
+        d = _finite_depth(scene.depth[k])
+        png = _finite_depth(depth_at_photo_size(scene, k)) if photo_size else d
+        scale = float(png.max()) / 65535 if png.max() > 0 else 1.0
+        scales[f"{stem}_depth.png"] = scale
+        _save_png(PIL.Image.fromarray(np.round(png / scale).astype(np.uint16)), folder / f"{stem}_depth.png")
         valid = scene.mask[k] & (d > 0)
         lo, hi = np.percentile(d[valid], [2, 98]) if valid.any() else (0.0, 1.0)
         prev = colormap((d - lo) / max(hi - lo, 1e-12))
