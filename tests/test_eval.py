@@ -3,14 +3,24 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
+import warnings
 
 import numpy as np
 import pytest
 from conftest import parity_file, tiny_checkpoint_args
 
 from mono3r.data.synthetic import intrinsics, look_at, make_scene, render_view
-from mono3r.eval.benchmarks import KINECT_K, load_7scenes, load_nrgbd, sample_frames, write_7scenes, write_nrgbd
+from mono3r.eval.benchmarks import (
+    KINECT_K,
+    SEVENSCENES_RGB_K,
+    load_7scenes,
+    load_nrgbd,
+    sample_frames,
+    write_7scenes,
+    write_nrgbd,
+)
 from mono3r.eval.runner import _folder
 
 
@@ -41,12 +51,39 @@ def _check_round_trip(views, seq):
         assert fr["valid"].sum() == v.valid.sum()
 
 
-def test_7scenes_round_trip(tmp_path):
-    views = _views(480, 640, KINECT_K)
-    write_7scenes(views, tmp_path, "chess", "seq-01")
-    (seq,) = load_7scenes(tmp_path)
-    assert seq.name == "chess/seq-01"
-    _check_round_trip(views, seq)
+def test_7scenes_reads_test_split_and_registered_depth(tmp_path):
+    views = _views(480, 640, SEVENSCENES_RGB_K)
+    write_7scenes(views, tmp_path, "chess", "seq-03")
+    write_7scenes(views[:2], tmp_path, "chess", "seq-01", test=False)  # a training sequence
+    assert (tmp_path / "chess" / "TestSplit.txt").read_text().split() == ["sequence3"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the protocol's layout raises no warning
+        seqs = load_7scenes(tmp_path)
+    assert [s.name for s in seqs] == ["chess/seq-03"]
+    assert np.array_equal(seqs[0].frames[0].load()["K"], SEVENSCENES_RGB_K)
+    _check_round_trip(views, seqs[0])
+
+
+def test_7scenes_drops_depth_beyond_10m(tmp_path):
+    v = _views(480, 640, SEVENSCENES_RGB_K, n=1)[0]
+    depth = v.depth.copy()
+    far = np.zeros_like(v.valid)
+    far[:40] = True
+    depth[far] = 12.0  # 12 m: stored fine in uint16 mm, outside the protocol's range
+    depth[40:50] = 0.0005  # below 1 mm
+    valid = v.valid | far
+    write_7scenes([dataclasses.replace(v, depth=depth, valid=valid)], tmp_path, "fire", "seq-01")
+    fr = load_7scenes(tmp_path)[0].frames[0].load()
+    assert not fr["valid"][:50].any() and (fr["depth"][:50] == 0).all()
+    assert fr["valid"][50:].sum() == v.valid[50:].sum()
+
+
+def test_7scenes_raw_depth_is_read_with_the_depth_camera_and_a_warning(tmp_path):
+    views = _views(48, 64, KINECT_K, n=2)
+    write_7scenes(views, tmp_path, "heads", "seq-02", projected=False)
+    with pytest.warns(UserWarning, match="depth.proj.png"):
+        (seq,) = load_7scenes(tmp_path)
+    assert np.array_equal(seq.frames[0].load()["K"], KINECT_K)
 
 
 def test_nrgbd_round_trip_converts_opengl_poses(tmp_path):
@@ -66,8 +103,10 @@ def test_frame_sampling_is_fixed_and_recorded():
 
 
 def test_missing_dataset_is_a_clear_error(tmp_path):
-    with pytest.raises(FileNotFoundError, match="no 7Scenes sequences"):
+    with pytest.raises(FileNotFoundError, match="no 7Scenes test sequences"):
         load_7scenes(tmp_path)
+    with pytest.raises(FileNotFoundError, match="no 7Scenes test sequences"):
+        load_7scenes(tmp_path / "not-there")
 
 
 def test_eval_synthetic_end_to_end(tmp_path, capsys):
@@ -111,6 +150,16 @@ def test_eval_synthetic_end_to_end(tmp_path, capsys):
     assert "Depth AbsRel by surface class" in capsys.readouterr().out
 
 
+def test_nrgbd_clips_depth_at_10m(tmp_path):
+    v = _views(48, 64, intrinsics(48, 64, 60), n=1)[0]
+    depth = v.depth.copy()
+    depth[:5] = 10.5
+    write_nrgbd([dataclasses.replace(v, depth=depth, valid=v.valid | (depth > 10))], tmp_path, "kitchen")
+    fr = load_nrgbd(tmp_path)[0].frames[0].load()
+    assert not fr["valid"][:5].any() and (fr["depth"][:5] == 0).all()
+    assert np.array_equal(fr["valid"][5:], v.valid[5:])
+
+
 def test_nrgbd_scenes_keep_their_own_intrinsics(tmp_path):
     a = _views(48, 64, intrinsics(48, 64, 60), n=2)
     b = _views(48, 64, intrinsics(48, 64, 80), n=2, seed=3)
@@ -121,18 +170,22 @@ def test_nrgbd_scenes_keep_their_own_intrinsics(tmp_path):
     assert np.allclose(sa.frames[1].load()["cam2world"], a[1].cam2world)
 
 
-def test_dtu_round_trip_in_millimetres(tmp_path):
-    from mono3r.eval.benchmarks import load_dtu, write_dtu
+@pytest.mark.parametrize("depth_format", ["npy", "pfm"])
+def test_dtu_round_trip_in_millimetres(tmp_path, depth_format):
+    from mono3r.eval.benchmarks import erode_mask, load_dtu, write_dtu
 
     views = _views(48, 64, intrinsics(48, 64, 60), n=11)
-    write_dtu(views, tmp_path, scan=1)
+    write_dtu(views, tmp_path, scan=1, depth_format=depth_format)
+    assert (tmp_path / "scan1" / "depths" / f"00000005.{depth_format}").is_file()
     (seq,) = load_dtu(tmp_path)
-    assert seq.units == "mm" and [f.name for f in seq.frames] == ["00000000", "00000005", "00000010"]
-    fr, v = seq.frames[1].load(), views[5]
+    # every view is a frame: the runner draws its 10 with the seed
+    assert seq.units == "mm" and [f.name for f in seq.frames] == [f"{k:08d}" for k in range(11)]
+    fr, v = seq.frames[5].load(), views[5]
+    assert np.array_equal(fr["valid"], erode_mask(v.valid))
     mm = v.cam2world.copy()
     mm[:3, 3] *= 1000
     assert np.allclose(fr["cam2world"], mm, atol=1e-6) and np.allclose(fr["K"], v.K)
-    ys, xs = np.nonzero(v.valid)
+    ys, xs = np.nonzero(fr["valid"])
     i = len(ys) // 3
     d = fr["depth"][ys[i], xs[i]]
     assert abs(d - 1000 * v.depth[ys[i], xs[i]]) < 1e-2
@@ -143,6 +196,26 @@ def test_dtu_round_trip_in_millimetres(tmp_path):
     w2c = np.linalg.inv(fr["cam2world"])
     pc = w2c[:3, :3] @ world + w2c[:3, 3]
     assert np.abs(pc[:2] / pc[2] * np.diag(fr["K"])[:2] + fr["K"][:2, 2] - [xs[i] + 0.5, ys[i] + 0.5]).max() < 1e-4
+
+
+def test_dtu_masks_are_thresholded_and_eroded_like_the_reference(tmp_path):
+    cv2 = pytest.importorskip("cv2", reason="opencv-python-headless is a dev dependency: pip install -e '.[dev]'")
+    from mono3r.eval.benchmarks import erode_mask, load_dtu, write_dtu
+
+    rng = np.random.default_rng(0)
+    for trial in range(5):
+        m = rng.random((40, 52)) < 0.9 - 0.1 * trial
+        m[5:30, 8:45] = True  # a blob that survives erosion
+        ref = cv2.erode(m.astype(np.uint8), np.ones((10, 10), np.uint8), iterations=1).astype(bool)
+        assert np.array_equal(erode_mask(m), ref), trial
+    views = _views(48, 64, intrinsics(48, 64, 60), n=1)
+    obj = np.zeros((48, 64), bool)
+    obj[10:40, 12:50] = True
+    write_dtu(views, tmp_path, scan=24, masks=[obj])
+    fr = load_dtu(tmp_path)[0].frames[0].load()
+    expected = erode_mask(obj) & views[0].valid
+    assert np.array_equal(fr["valid"], expected) and expected.sum() < obj.sum()
+    assert (fr["depth"][~expected] == 0).all()
 
 
 def test_eth3d_and_tnt_round_trip(tmp_path):
@@ -172,6 +245,33 @@ def test_colmap_reader_reads_our_export(tmp_path):
     bad.write_text("1 OPENCV 64 48 50 50 32 24 0.1 0 0 0\n")
     with pytest.raises(ValueError, match="distortion"):
         read_cameras_txt(bad)
+
+
+def test_tnt_binary_model_and_distortion_by_name(tmp_path):
+    from mono3r.eval.benchmarks import load_tnt, write_tnt
+    from mono3r.io.colmap import read_model
+
+    views = _views(48, 64, intrinsics(48, 64, 70))
+    write_tnt(views, tmp_path / "a", "Barn", binary=True)
+    assert (tmp_path / "a" / "Barn" / "sparse" / "0" / "images.bin").is_file()
+    (seq,) = load_tnt(tmp_path / "a")
+    for v, f in zip(views, seq.frames):
+        fr = f.load()
+        assert np.allclose(fr["cam2world"], v.cam2world, atol=1e-9) and np.allclose(fr["K"], v.K)
+    # zero distortion coefficients are a pinhole camera
+    write_tnt(views, tmp_path / "b", "Barn", binary=True, model="OPENCV", distortion=(0, 0, 0, 0))
+    cams, _ = read_model(tmp_path / "b" / "Barn" / "sparse" / "0")
+    assert cams[1]["model"] == "OPENCV" and np.allclose(cams[1]["K"], views[0].K)
+    write_tnt(views, tmp_path / "c", "Barn", binary=True, model="OPENCV", distortion=(0.12, 0, 0, 0))
+    with pytest.raises(ValueError, match=r"camera model OPENCV with lens distortion \(0.12, 0, 0, 0\)"):
+        load_tnt(tmp_path / "c")[0].frames[0].load()
+    write_tnt(views, tmp_path / "d", "Barn", binary=True, model="OPENCV_FISHEYE")
+    with pytest.raises(ValueError, match="OPENCV_FISHEYE is not a pinhole model"):
+        load_tnt(tmp_path / "d")
+    trunc = tmp_path / "a" / "Barn" / "sparse" / "0" / "images.bin"
+    trunc.write_bytes(trunc.read_bytes()[:30])
+    with pytest.raises(ValueError, match="truncated"):
+        load_tnt(tmp_path / "a")
 
 
 def test_runner_on_pose_only_benchmark(tmp_path):

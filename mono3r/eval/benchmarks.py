@@ -6,30 +6,40 @@ OpenCV axes. Writers turn synthetic scenes into each official layout (used by th
 handy to check a pipeline end to end without the real data).
 
 Layouts (what the loaders expect under ``--root``):
-- **7Scenes** (original / SimpleRecon layout): ``<scene>/seq-XX/frame-NNNNNN.color.png``,
-  ``.depth.png`` (uint16 millimetres, 65535 = invalid), ``.pose.txt`` (4x4 camera-to-world).
-  Kinect intrinsics fx = fy = 585, principal point (320, 240) unless given.
+- **7Scenes** (the release, as Spann3R / CUT3R evaluate it): ``<scene>/TestSplit.txt`` (lines
+  ``sequenceN``: only those sequences are read), ``<scene>/seq-XX/frame-NNNNNN.color.png``,
+  ``.depth.proj.png`` (uint16 millimetres registered to the RGB camera, 65535 = invalid),
+  ``.pose.txt`` (4x4 camera-to-world). Intrinsics of the RGB camera: fx = fy = 525, principal
+  point (320, 240). Depth outside (1 mm, 10 m] is dropped. Without ``.depth.proj.png`` the raw
+  ``.depth.png`` (depth camera, not registered) is read with fx = fy = 585, with a warning.
   Get it from Microsoft Research ("RGB-D Dataset 7-Scenes").
 - **NRGBD** (Neural RGB-D Surface Reconstruction): ``<scene>/images/img{k}.png``,
-  ``<scene>/depth/depth{k}.png`` (uint16 millimetres, 0 = invalid), ``<scene>/poses.txt``
-  (4 rows per frame, **OpenGL** camera-to-world; converted to OpenCV here), ``<scene>/focal.txt``.
-- **DTU** (MVSNet-style test layout; millimetres, as the field reports it):
+  ``<scene>/depth/depth{k}.png`` (uint16 millimetres, 0 = invalid; above 10 m dropped),
+  ``<scene>/poses.txt`` (4 rows per frame, **OpenGL** camera-to-world; converted to OpenCV here),
+  ``<scene>/focal.txt``.
+- **DTU** (the layout the paper's protocol reads; millimetres, as the field reports it):
   ``scan{N}/images/{k:08d}.png|jpg``, ``scan{N}/cams/{k:08d}_cam.txt`` (MVSNet camera file:
-  ``extrinsic`` + 4x4 world-to-camera, ``intrinsic`` + 3x3), ``scan{N}/depths/{k:08d}.pfm``
-  (float depth, mm, 0 = invalid), ``scan{N}/masks/{k:08d}.png`` (object mask, optional). The 22
-  test scans are used when present; frames are every 5th view (0, 5, ..., 45: 10 frames).
+  ``extrinsic`` + 4x4 world-to-camera, ``intrinsic`` + 3x3), ``scan{N}/depths/{k:08d}.npy``
+  (float depth, mm, 0 = invalid; MVSNet's ``.pfm`` is read too) and
+  ``scan{N}/binary_masks/{k:08d}.png`` (object mask: > 0.5 after /255, then eroded by a
+  10 x 10 square as the reference protocol does; ``masks/`` is accepted as well). The 22 test
+  scans are used when present. Every view is a frame: the runner draws its 10 with the seed.
 - **ETH3D** (high-res multi-view, undistorted DSLR): ``<scene>/images/dslr_images_undistorted/*.JPG``,
   ``<scene>/dslr_calibration_undistorted/{cameras,images}.txt`` (COLMAP text) and
   ``<scene>/ground_truth_depth/dslr_images/<name>`` (raw little-endian float32, H x W, metres;
   0 or inf = invalid).
-- **Tanks & Temples**: ``<scene>/images/*.jpg`` and ``<scene>/sparse/{cameras,images}.txt``
-  (COLMAP text). No per-frame depth: pose metrics only.
+- **Tanks & Temples**: ``<scene>/images/*.jpg`` and a COLMAP model in ``<scene>/sparse/0`` or
+  ``<scene>/sparse`` (binary ``.bin`` or text ``.txt``). Cameras with lens distortion are refused
+  by model name and coefficients (use the undistorted release). No per-frame depth: pose
+  metrics only.
 - **synthetic**: rendered on the fly by :mod:`mono3r.data.synthetic` with textureless,
   repetitive and thin-structure difficulty, so the table can be produced on any machine.
 """
 
 from __future__ import annotations
 
+import re
+import warnings
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -69,52 +79,113 @@ def _png16(path: Path) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------- 7Scenes
+# The RGB camera (what depth.proj.png is registered to) and the depth camera (raw depth.png).
+SEVENSCENES_RGB_K = np.array([[525.0, 0, 320.0], [0, 525.0, 240.0], [0, 0, 1]])
 KINECT_K = np.array([[585.0, 0, 320.0], [0, 585.0, 240.0], [0, 0, 1]])
+SEVENSCENES_MAX_DEPTH = 10.0  # metres
+SEVENSCENES_MIN_DEPTH = 1e-3
+
+
+def _7scenes_split(scene_dir: Path) -> set[str] | None:
+    """Sequence folder names listed in ``TestSplit.txt`` (``sequence2`` -> ``seq-02``), or None
+    when the scene has no split file."""
+    split = scene_dir / "TestSplit.txt"
+    if not split.is_file():
+        return None
+    names = set()
+    for line in split.read_text().splitlines():
+        line = line.strip()
+        if not line:
+            continue
+        m = re.fullmatch(r"sequence(\d+)", line)
+        if m is None:
+            raise ValueError(f"{split}: line {line!r}: expected 'sequenceN'")
+        names.add(f"seq-{int(m.group(1)):02d}")
+    return names
+
+
+def _7scenes_depth(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    depth = _png16(path)
+    metres = depth / 1000
+    valid = (depth < 65535) & (metres > SEVENSCENES_MIN_DEPTH) & (metres <= SEVENSCENES_MAX_DEPTH)
+    return np.where(valid, metres, 0), valid
 
 
 def load_7scenes(root, intrinsics: np.ndarray | None = None) -> list[Sequence]:
+    """The test sequences of each scene (all sequences where a scene has no ``TestSplit.txt``)."""
     root = Path(root)
-    K = KINECT_K if intrinsics is None else np.asarray(intrinsics, dtype=np.float64)
     seqs = []
-    for seq_dir in sorted(p for p in root.glob("*/seq-*") if p.is_dir()):
-        colors = sorted(seq_dir.glob("frame-*.color.png"))
-        frames = []
-        for c in colors:
-            stem = c.name[: -len(".color.png")]
+    for scene_dir in sorted(p for p in root.iterdir() if p.is_dir()) if root.is_dir() else []:
+        split = _7scenes_split(scene_dir)
+        seq_dirs = sorted(p for p in scene_dir.glob("seq-*") if p.is_dir())
+        if split is None and seq_dirs:
+            warnings.warn(f"{scene_dir}: no TestSplit.txt; every sequence is evaluated", stacklevel=2)
+        for seq_dir in seq_dirs:
+            if split is not None and seq_dir.name not in split:
+                continue
+            colors = sorted(seq_dir.glob("frame-*.color.png"))
+            if not colors:
+                continue
+            projected = (seq_dir / (colors[0].name[: -len(".color.png")] + ".depth.proj.png")).is_file()
+            if intrinsics is not None:
+                K = np.asarray(intrinsics, dtype=np.float64)
+            else:
+                K = SEVENSCENES_RGB_K if projected else KINECT_K
+            if not projected:
+                warnings.warn(
+                    f"{seq_dir}: no depth.proj.png (depth registered to the RGB camera); reading the raw "
+                    "depth.png with the depth camera's intrinsics (fx = fy = 585), which is not the protocol",
+                    stacklevel=2,
+                )
+            suffix = ".depth.proj.png" if projected else ".depth.png"
+            frames = []
+            for c in colors:
+                stem = c.name[: -len(".color.png")]
 
-            def load(c=c, stem=stem, d=seq_dir):
-                depth = _png16(d / f"{stem}.depth.png")
-                valid = (depth > 0) & (depth < 65535)
-                return {
-                    "image": np.asarray(PIL.Image.open(c).convert("RGB")),
-                    "depth": np.where(valid, depth / 1000, 0),
-                    "valid": valid,
-                    "K": K.copy(),
-                    "cam2world": np.loadtxt(d / f"{stem}.pose.txt").reshape(4, 4),
-                }
+                def load(c=c, stem=stem, d=seq_dir, suffix=suffix, K=K):
+                    depth, valid = _7scenes_depth(d / f"{stem}{suffix}")
+                    return {
+                        "image": np.asarray(PIL.Image.open(c).convert("RGB")),
+                        "depth": depth,
+                        "valid": valid,
+                        "K": K.copy(),
+                        "cam2world": np.loadtxt(d / f"{stem}.pose.txt").reshape(4, 4),
+                    }
 
-            frames.append(Frame(stem, load))
-        if frames:
-            seqs.append(Sequence(f"{seq_dir.parent.name}/{seq_dir.name}", frames))
+                frames.append(Frame(stem, load))
+            seqs.append(Sequence(f"{scene_dir.name}/{seq_dir.name}", frames))
     if not seqs:
-        raise FileNotFoundError(f"{root}: no 7Scenes sequences (expected <scene>/seq-XX/frame-*.color.png)")
+        raise FileNotFoundError(
+            f"{root}: no 7Scenes test sequences (expected <scene>/TestSplit.txt and <scene>/seq-XX/frame-*.color.png)"
+        )
     return seqs
 
 
-def write_7scenes(views, root, scene: str, seq: str) -> Path:
-    """Write synthetic views (rendered with Kinect-like intrinsics) in the 7Scenes layout."""
+def write_7scenes(views, root, scene: str, seq: str, test: bool = True, projected: bool = True) -> Path:
+    """Write synthetic views in the 7Scenes layout; ``seq`` (``seq-XX``) is added to the scene's
+    ``TestSplit.txt`` (``test``) or ``TrainSplit.txt``; depth goes to ``.depth.proj.png``
+    (``projected``, views rendered with :data:`SEVENSCENES_RGB_K`) or the raw ``.depth.png``."""
     d = Path(root) / scene / seq
     d.mkdir(parents=True, exist_ok=True)
     for k, v in enumerate(views):
         stem = f"frame-{k:06d}"
         depth = np.where(v.valid, np.round(v.depth * 1000), 65535).clip(0, 65535).astype(np.uint16)
+        suffix = ".depth.proj.png" if projected else ".depth.png"
         atomic_write(d / f"{stem}.color.png", lambda t, v=v: PIL.Image.fromarray(v.image).save(t, format="PNG"))
-        atomic_write(d / f"{stem}.depth.png", lambda t, a=depth: PIL.Image.fromarray(a).save(t, format="PNG"))
+        atomic_write(d / f"{stem}{suffix}", lambda t, a=depth: PIL.Image.fromarray(a).save(t, format="PNG"))
         atomic_write(d / f"{stem}.pose.txt", lambda t, v=v: np.savetxt(t, v.cam2world))
+    split = Path(root) / scene / ("TestSplit.txt" if test else "TrainSplit.txt")
+    lines = split.read_text().split() if split.is_file() else []
+    entry = f"sequence{int(seq.split('-')[1])}"
+    if entry not in lines:
+        atomic_write(split, lambda t: Path(t).write_text("\n".join([*lines, entry]) + "\n"))
     return d
 
 
 # --------------------------------------------------------------------------------- NRGBD
+NRGBD_MAX_DEPTH = 10.0  # metres, as the published evaluations clip it
+
+
 def load_nrgbd(root) -> list[Sequence]:
     root = Path(root)
     seqs = []
@@ -130,8 +201,15 @@ def load_nrgbd(root) -> list[Sequence]:
                 img = np.asarray(PIL.Image.open(scene / "images" / f"img{k}.png").convert("RGB"))
                 h, w = img.shape[:2]
                 depth = _png16(scene / "depth" / f"depth{k}.png") / 1000
+                valid = (depth > 0) & (depth <= NRGBD_MAX_DEPTH)
                 K = np.array([[focal, 0, w / 2], [0, focal, h / 2], [0, 0, 1]])
-                return {"image": img, "depth": depth, "valid": depth > 0, "K": K, "cam2world": poses[k] @ GL_TO_CV}
+                return {
+                    "image": img,
+                    "depth": np.where(valid, depth, 0),
+                    "valid": valid,
+                    "K": K,
+                    "cam2world": poses[k] @ GL_TO_CV,
+                }
 
             frames.append(Frame(f"img{k}", load))
         seqs.append(Sequence(scene.name, frames))
@@ -191,6 +269,37 @@ def read_mvsnet_cam(path) -> tuple[np.ndarray, np.ndarray]:
     return np.linalg.inv(w2c), K
 
 
+DTU_MASK_EROSION = 10  # the reference protocol erodes the object masks by a 10 x 10 square
+
+
+def erode_mask(mask: np.ndarray, size: int = DTU_MASK_EROSION) -> np.ndarray:
+    """Binary erosion by a ``size x size`` square, anchored as OpenCV anchors it (offsets
+    ``-size//2 .. size - size//2 - 1``); outside the image counts as inside the mask, like
+    ``cv2.erode``'s default border. ``(H, W)`` bool -> ``(H, W)`` bool."""
+    from scipy.ndimage import minimum_filter
+
+    return minimum_filter(np.asarray(mask, dtype=np.uint8), size=size, mode="constant", cval=1).astype(bool)
+
+
+def _dtu_depth(scan: Path, k: int) -> np.ndarray:
+    npy = scan / "depths" / f"{k:08d}.npy"
+    if npy.is_file():
+        return np.load(npy, allow_pickle=False).astype(np.float64)
+    pfm = scan / "depths" / f"{k:08d}.pfm"
+    if pfm.is_file():
+        return read_pfm(pfm)
+    raise FileNotFoundError(f"{scan / 'depths'}: no depth for view {k} (expected {k:08d}.npy or {k:08d}.pfm)")
+
+
+def _dtu_mask(scan: Path, k: int) -> np.ndarray | None:
+    for sub in ("binary_masks", "masks"):
+        path = scan / sub / f"{k:08d}.png"
+        if path.is_file():
+            m = np.asarray(PIL.Image.open(path).convert("L"), dtype=np.float64) / 255.0
+            return erode_mask(m > 0.5)
+    return None
+
+
 def load_dtu(root) -> list[Sequence]:
     root = Path(root)
     scans = sorted((p for p in root.glob("scan*") if p.is_dir()), key=lambda p: int(p.name[4:]))
@@ -199,16 +308,18 @@ def load_dtu(root) -> list[Sequence]:
     for scan in test or scans:
         images = sorted(p for p in (scan / "images").iterdir() if p.suffix.lower() in (".png", ".jpg"))
         frames = []
-        for img in images[::5]:
+        for img in images:
             k = int(img.stem)
 
             def load(img=img, k=k, scan=scan):
                 c2w, K = read_mvsnet_cam(scan / "cams" / f"{k:08d}_cam.txt")
-                depth = read_pfm(scan / "depths" / f"{k:08d}.pfm")
-                valid = depth > 0
-                mask_path = scan / "masks" / f"{k:08d}.png"
-                if mask_path.exists():
-                    valid &= np.asarray(PIL.Image.open(mask_path).convert("L")) > 127
+                depth = _dtu_depth(scan, k)
+                valid = np.isfinite(depth) & (depth > 0)
+                mask = _dtu_mask(scan, k)
+                if mask is not None:
+                    if mask.shape != depth.shape:
+                        raise ValueError(f"{scan}: view {k}: mask {mask.shape} and depth {depth.shape} differ in size")
+                    valid &= mask
                 return {
                     "image": np.asarray(PIL.Image.open(img).convert("RGB")),
                     "depth": np.where(valid, depth, 0),
@@ -224,10 +335,12 @@ def load_dtu(root) -> list[Sequence]:
     return seqs
 
 
-def write_dtu(views, root, scan: int, unit_scale: float = 1000.0) -> Path:
-    """Synthetic views (metres) in the DTU layout, scaled to millimetres."""
+def write_dtu(views, root, scan: int, unit_scale: float = 1000.0, masks=None, depth_format: str = "npy") -> Path:
+    """Synthetic views (metres) in the DTU layout, scaled to millimetres. ``masks``: per-view
+    object masks for ``binary_masks/`` (default: the valid pixels); ``depth_format``: ``npy``
+    (the reference format) or ``pfm`` (MVSNet's)."""
     d = Path(root) / f"scan{scan}"
-    for sub in ("images", "cams", "depths", "masks"):
+    for sub in ("images", "cams", "depths", "binary_masks"):
         (d / sub).mkdir(parents=True, exist_ok=True)
     for k, v in enumerate(views):
         w2c = np.linalg.inv(v.cam2world)
@@ -236,9 +349,22 @@ def write_dtu(views, root, scan: int, unit_scale: float = 1000.0) -> Path:
         txt += "\n".join(" ".join(f"{x:.12g}" for x in r) for r in v.K) + "\n\n425 2.5\n"
         atomic_write(d / "cams" / f"{k:08d}_cam.txt", lambda t, txt=txt: Path(t).write_text(txt))
         atomic_write(d / "images" / f"{k:08d}.png", lambda t, v=v: PIL.Image.fromarray(v.image).save(t, format="PNG"))
-        write_pfm(d / "depths" / f"{k:08d}.pfm", np.where(v.valid, v.depth * unit_scale, 0))
-        mask = (v.valid * 255).astype(np.uint8)
-        atomic_write(d / "masks" / f"{k:08d}.png", lambda t, m=mask: PIL.Image.fromarray(m).save(t, format="PNG"))
+        depth = np.where(v.valid, v.depth * unit_scale, 0).astype(np.float32)
+        if depth_format == "npy":
+
+            def write_npy(t, a=depth):
+                with open(t, "wb") as f:
+                    np.save(f, a)
+
+            atomic_write(d / "depths" / f"{k:08d}.npy", write_npy)
+        elif depth_format == "pfm":
+            write_pfm(d / "depths" / f"{k:08d}.pfm", depth)
+        else:
+            raise ValueError(f"depth_format {depth_format!r}: expected npy or pfm")
+        m = v.valid if masks is None else masks[k]
+        mask = (np.asarray(m) * 255).astype(np.uint8)
+        path = d / "binary_masks" / f"{k:08d}.png"
+        atomic_write(path, lambda t, m=mask: PIL.Image.fromarray(m).save(t, format="PNG"))
     return d
 
 
@@ -261,11 +387,11 @@ def _write_colmap_text(folder: Path, views, names: list[str]) -> None:
 
 
 def _colmap_frames(image_dir: Path, model_dir: Path, depth_fn=None) -> list[Frame]:
-    from ..io.colmap import read_cameras_txt, read_images_txt
+    from ..io.colmap import read_model
 
-    cams = read_cameras_txt(model_dir / "cameras.txt")
+    cams, images = read_model(model_dir)
     frames = []
-    for im in sorted(read_images_txt(model_dir / "images.txt"), key=lambda r: r["name"]):
+    for im in sorted(images, key=lambda r: r["name"]):
 
         def load(im=im):
             img = np.asarray(PIL.Image.open(image_dir / im["name"]).convert("RGB"))
@@ -316,24 +442,49 @@ def write_eth3d(views, root, scene: str) -> Path:
 
 
 def load_tnt(root) -> list[Sequence]:
+    from ..io.colmap import has_model
+
     root = Path(root)
     seqs = []
     for scene in sorted(p for p in root.iterdir() if p.is_dir()):
-        model = scene / "sparse" / "0" if (scene / "sparse" / "0" / "images.txt").is_file() else scene / "sparse"
-        if (model / "images.txt").is_file():
+        model = next((m for m in (scene / "sparse" / "0", scene / "sparse") if has_model(m)), None)
+        if model is not None:
             seqs.append(Sequence(scene.name, _colmap_frames(scene / "images", model)))
     if not seqs:
-        raise FileNotFoundError(f"{root}: no Tanks & Temples scenes (expected <scene>/sparse/images.txt)")
+        raise FileNotFoundError(
+            f"{root}: no Tanks & Temples scenes (expected <scene>/sparse[/0]/cameras.bin + images.bin or .txt)"
+        )
     return seqs
 
 
-def write_tnt(views, root, scene: str) -> Path:
+def write_tnt(views, root, scene: str, binary: bool = False, model: str = "PINHOLE", distortion=()) -> Path:
+    """Synthetic views in the Tanks & Temples layout: text model in ``sparse/``, or (``binary``)
+    a binary model in ``sparse/0`` whose cameras use COLMAP ``model`` with extra ``distortion``
+    parameters (for testing how distorted cameras are handled)."""
+    from ..io.colmap import CAMERA_MODELS, w2c_quaternion, write_cameras_bin, write_images_bin
+
     d = Path(root) / scene
     names = [f"{k:06d}.png" for k in range(len(views))]
     (d / "images").mkdir(parents=True, exist_ok=True)
     for v, n in zip(views, names):
         atomic_write(d / "images" / n, lambda t, v=v: PIL.Image.fromarray(v.image).save(t, format="PNG"))
-    _write_colmap_text(d / "sparse", views, names)
+    if not binary:
+        _write_colmap_text(d / "sparse", views, names)
+        return d
+    folder = d / "sparse" / "0"
+    folder.mkdir(parents=True, exist_ok=True)
+    h, w = views[0].depth.shape
+    cams, images = [], []
+    for k, (v, n) in enumerate(zip(views, names)):
+        fx, fy, cx, cy = v.K[0, 0], v.K[1, 1], v.K[0, 2], v.K[1, 2]
+        base = [fx, cx, cy] if model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL") else [fx, fy, cx, cy]
+        params = base + list(distortion)
+        params += [0.0] * (CAMERA_MODELS[model][1] - len(params))
+        cams.append((k + 1, model, w, h, params))
+        q, t = w2c_quaternion(v.cam2world)
+        images.append((k + 1, q, t, k + 1, n, np.zeros((0, 2)), np.zeros(0, dtype=np.int64)))
+    write_cameras_bin(folder / "cameras.bin", cams)
+    write_images_bin(folder / "images.bin", images)
     return d
 
 

@@ -12,7 +12,7 @@ import numpy as np
 import PIL.Image
 
 from ..checkpoints.state_dict import atomic_write
-from .colmap import w2c_quaternion
+from .colmap import w2c_quaternion, write_cameras_bin, write_images_bin
 from .scene import Scene
 from .viewer import write_viewer
 
@@ -152,23 +152,6 @@ def write_colmap(scene: Scene, folder, max_points: int = 200_000, binary: bool =
         atomic_write(folder / "points3D.txt", lambda tmp: Path(tmp).write_text("\n".join(lines) + "\n"))
     if binary:
 
-        def cameras_bin(tmp):
-            with open(tmp, "wb") as f:
-                f.write(struct.pack("<Q", len(cams)))
-                for cid, _, cw, ch, params in cams:
-                    f.write(struct.pack("<iiQQ4d", cid, 1, cw, ch, *params))
-
-        def images_bin(tmp):
-            with open(tmp, "wb") as f:
-                f.write(struct.pack("<Q", len(images)))
-                for iid, q, t, cid, name, pts2d, pids in images:
-                    f.write(struct.pack("<i7di", iid, *q, *t, cid))
-                    f.write(name.encode("utf-8") + b"\x00")
-                    f.write(struct.pack("<Q", len(pts2d)))
-                    rec = np.empty(len(pts2d), dtype=[("x", "<f8"), ("y", "<f8"), ("id", "<i8")])
-                    rec["x"], rec["y"], rec["id"] = pts2d[:, 0], pts2d[:, 1], pids
-                    f.write(rec.tobytes())
-
         def points_bin(tmp):
             rec = np.empty(
                 len(xyz),
@@ -189,8 +172,8 @@ def write_colmap(scene: Scene, folder, max_points: int = 200_000, binary: bool =
                 f.write(struct.pack("<Q", len(xyz)))
                 f.write(rec.tobytes())
 
-        atomic_write(folder / "cameras.bin", cameras_bin)
-        atomic_write(folder / "images.bin", images_bin)
+        write_cameras_bin(folder / "cameras.bin", cams)
+        write_images_bin(folder / "images.bin", images)
         atomic_write(folder / "points3D.bin", points_bin)
     return folder
 
