@@ -260,7 +260,10 @@ def _cmd_train(args) -> int:
         device=args.device,
         precision=args.precision,
         num_workers=args.workers,
+        refiner_lr_mult=args.refiner_lr_mult,
     )
+    if args.refiner_lr_mult != 1.0 and args.stage != "mono3r":
+        raise ValueError("--refiner-lr-mult applies to --stage mono3r only (the other stages have no refiner)")
     from .io.outdir import folder_lock
 
     # A run folder is resumable on purpose: locked against a second run, not swapped.
@@ -313,6 +316,13 @@ def _finite_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if v != v or v in (float("inf"), float("-inf")):
         raise argparse.ArgumentTypeError(f"{text!r}: expected a finite number")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    v = _finite_float(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a positive number")
     return v
 
 
@@ -503,6 +513,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--batch-size", type=_int_at_least(1), default=8, help="pairs per step and rank")
     tr.add_argument("--lr", type=float, default=3e-4, help="peak learning rate (AdamW)")
     tr.add_argument("--warmup", type=_int_at_least(1), default=100, help="linear warmup steps before the cosine")
+    tr.add_argument(
+        "--refiner-lr-mult",
+        type=_positive_float,
+        default=1.0,
+        help="mono3r: the refiner's learning rate as a multiple of --lr (it starts from scratch)",
+    )
     tr.add_argument("--weight-decay", type=float, default=0.05, help="AdamW weight decay (not on norms/biases)")
     tr.add_argument("--epoch-size", type=_int_at_least(1), help="pairs per epoch over the mix (default: all)")
     tr.add_argument("--size", type=int, default=224, help="training crop (square, pixels)")

@@ -52,6 +52,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     precision: str = "auto"  # auto | fp32 | bf16
+    refiner_lr_mult: float = 1.0  # mono3r stage: the refiner's learning rate over the base rate
 
 
 def lr_factor(step: int, cfg: TrainConfig) -> float:
@@ -125,7 +126,7 @@ def train(task: Task, dataset, cfg: TrainConfig, resume: bool = True, progress: 
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
     model = task.model.to(device)
-    groups = param_groups(model, cfg.weight_decay)
+    groups = param_groups(model, cfg.weight_decay, cfg.refiner_lr_mult)
     if not any(g["params"] for g in groups):
         raise ValueError("nothing to train: every parameter is frozen")
     opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95))
@@ -163,7 +164,7 @@ def train(task: Task, dataset, cfg: TrainConfig, resume: bool = True, progress: 
             for v1, v2 in loader:
                 lr = cfg.lr * lr_factor(pos.step, cfg)
                 for g in opt.param_groups:
-                    g["lr"] = lr
+                    g["lr"] = lr * g.get("lr_mult", 1.0)
                 with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
                     loss, parts = task.loss(v1, v2, device)
                 opt.zero_grad(set_to_none=True)

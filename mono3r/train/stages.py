@@ -25,7 +25,7 @@ from ..geometry.pointmaps import depth_to_points
 from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
 from ..models.monocular import MoGeV1
 from ..models.pairwise import PairwiseConfig
-from .losses import moge_loss, mono3r_loss, pair_loss
+from .losses import moge_loss, mono3r_loss, pair_loss, refine_loss
 
 # Mono3R-mini's architectures (sized for a 2-core CPU; see docs/model_card.md).
 MINI_PAIRWISE = PairwiseConfig(
@@ -84,16 +84,32 @@ def decoder_blocks_and_heads(net: PairwiseNet, k: int) -> list[nn.Module]:
     return mods
 
 
-def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
-    """Trainable parameters in two groups: with weight decay, and without it for norms, biases,
-    tokens and position tables (1-D tensors and the named embeddings)."""
-    decay, no_decay = [], []
+def param_groups(model: nn.Module, weight_decay: float, refiner_lr_mult: float = 1.0) -> list[dict]:
+    """Trainable parameters in groups: with weight decay, and without it for norms, biases,
+    tokens and position tables (1-D tensors and the named embeddings); with
+    ``refiner_lr_mult != 1`` the refiner's parameters (names ``refiner.*``, trained from scratch
+    while the rest is fine-tuned) form their own two groups, whose ``lr_mult`` scales the
+    schedule's learning rate."""
+    groups: dict[tuple[bool, bool], list] = {}
     for name, p in model.named_parameters():
         if not p.requires_grad:
             continue
         skip = p.ndim <= 1 or any(s in name for s in ("token", "pos_embed", "position"))
-        (no_decay if skip else decay).append(p)
-    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+        own = refiner_lr_mult != 1.0 and name.startswith("refiner.")
+        groups.setdefault((own, skip), []).append(p)
+    out = []
+    for own in (False, True):
+        if own and not any(k[0] for k in groups):
+            continue
+        for skip in (False, True):
+            out.append(
+                {
+                    "params": groups.get((own, skip), []),
+                    "weight_decay": 0.0 if skip else weight_decay,
+                    "lr_mult": refiner_lr_mult if own else 1.0,
+                }
+            )
+    return out
 
 
 @dataclass
@@ -200,8 +216,15 @@ class Mono3RTask(Task):
         gt1, gt2 = gt_in_view1_frame(v1, v2)
         out = self.forward(v1["img"].to(device), v2["img"].to(device))
         m1, m2 = v1["valid_mask"].to(device), v2["valid_mask"].to(device)
-        res = mono3r_loss(out, gt1.to(device), gt2.to(device), m1, m2)
-        return res.total, {"pair": res.pair.item(), "refine": float(res.refine.detach())}
+        gt1, gt2 = gt1.to(device), gt2.to(device)
+        res = mono3r_loss(out, gt1, gt2, m1, m2)
+        with torch.no_grad():
+            # The unweighted regression error of P^0 beside each iterate's: refinement pays off
+            # where reg_N < reg_0.
+            _, (reg0,) = refine_loss(out.iterates[:1], gt1, gt2, m1, m2)
+        parts = {"pair": res.pair.item(), "refine": float(res.refine.detach()), "reg_0": float(reg0)}
+        parts |= {f"reg_{k + 1}": float(t.detach()) for k, t in enumerate(res.per_iteration)}
+        return res.total, parts
 
     def export(self, path):
         self.model.save(path)
