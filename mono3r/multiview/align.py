@@ -130,14 +130,18 @@ def _max_spanning_tree(n: int, score: dict[tuple[int, int], float]) -> list[tupl
 class _ViewSlots:
     """One view's share of the pair predictions: the ``S`` slots (edge, half) it appears in.
 
-    ``edge (S,)``; ``pa (S, 4, N)`` rows x, y, z (pair frame, minus the edge's centre) and 1;
-    ``weight (S, N)`` log-confidence (0 below ``min_conf``). Coordinates-first rows make every
-    per-pixel step a contiguous pass and every sum over pixels a matrix product.
+    ``edge (S,)``; ``pts (S, 3, N)`` float32 rows x, y, z (pair frame, minus the edge's centre);
+    ``weight (S, N)`` float16 log-confidence (0 below ``min_conf``); ``irls (S, N)`` float16, the
+    IRLS weight times the last pass's eps, ``weight * eps / max(r, eps)``, which lies in
+    ``[0, weight]`` and so fits float16 whatever eps is. 16 bytes per slot and pixel in all, as
+    many as the pair predictions themselves. Coordinates-first rows make every per-pixel step a
+    contiguous pass and every sum over pixels a matrix product.
     """
 
     edge: torch.Tensor
-    pa: torch.Tensor
+    pts: torch.Tensor
     weight: torch.Tensor
+    irls: torch.Tensor
 
 
 def _confidence_weight(conf: torch.Tensor, min_conf: float) -> torch.Tensor:
@@ -149,16 +153,19 @@ def _view_slots(pairs: PairPredictions, n_views: int, min_conf: float, centre: t
     n = pairs.pts1.shape[1] * pairs.pts1.shape[2]
     slots = []
     for v in range(n_views):
-        first = (pairs.edges[:, 0] == v).nonzero().flatten()
-        second = (pairs.edges[:, 1] == v).nonzero().flatten()
-        edge = torch.cat([first, second])
-        pa = torch.empty(len(edge), 4, n)
-        pa[: len(first), :3] = pairs.pts1[first].reshape(-1, n, 3).transpose(1, 2)
-        pa[len(first) :, :3] = pairs.pts2[second].reshape(-1, n, 3).transpose(1, 2)
-        pa[:, :3] -= centre[edge][:, :, None]
-        pa[:, 3] = 1
-        conf = torch.cat([pairs.conf1[first].reshape(-1, n), pairs.conf2[second].reshape(-1, n)])
-        slots.append(_ViewSlots(edge, pa, _confidence_weight(conf, min_conf)))
+        first = (pairs.edges[:, 0] == v).nonzero().flatten().tolist()
+        second = (pairs.edges[:, 1] == v).nonzero().flatten().tolist()
+        halves = [(e, 0) for e in first] + [(e, 1) for e in second]
+        edge = torch.tensor([e for e, _ in halves], dtype=torch.long)
+        pts = torch.empty(len(halves), 3, n)
+        weight = torch.empty(len(halves), n, dtype=torch.float16)
+        # Slot by slot: no temporary of all of a view's slots at once is ever made.
+        for k, (e, half) in enumerate(halves):
+            src = (pairs.pts1 if half == 0 else pairs.pts2)[e].reshape(n, 3)
+            torch.sub(src.T.float(), centre[e][:, None], out=pts[k])
+            conf = (pairs.conf1 if half == 0 else pairs.conf2)[e].reshape(n)
+            weight[k] = _confidence_weight(conf, min_conf)
+        slots.append(_ViewSlots(edge, pts, weight, weight.clone()))
     return slots
 
 
@@ -390,16 +397,22 @@ def global_align(
 
     centre = (pairs.pts1.float().mean((1, 2)) + pairs.pts2.float().mean((1, 2))) / 2
     slots = _view_slots(pairs, n_views, min_conf, centre)
-    total_weight = sum(float(sl.weight.sum()) for sl in slots)
+    total_weight = sum(float(sl.weight.float().sum()) for sl in slots)
     n_edges = edges.shape[0]
-    # Kept per slot across iterations: pa, the weights and the last residuals (1.5x the pair
-    # predictions in all). The IRLS-weighted points pa * w are made one view at a time, twice
-    # per iteration, instead of kept (which cost another 1x).
-    resid = [torch.empty_like(sl.weight) for sl in slots]
-    irls_eps = None  # the last step 2's IRLS weights were weight / max(resid, irls_eps); None: weight
+    # Kept per slot across iterations: the points, the weights and the IRLS weights (1x the
+    # pair predictions in all); each pass's residuals (0.25x) live until its loss is known.
+    # The float32 weights and the weighted points are made and dropped one view at a time.
+    irls_eps = None  # the eps of the IRLS weights in sl.irls; None: they are the plain weights
     history = []
     per_chunk = max(1, CAMERA_FIT_PIXELS // n)
     view_chunks = [slice(v, min(v + per_chunk, n_views)) for v in range(0, n_views, per_chunk)]
+
+    def slot_weights(sl: _ViewSlots) -> torch.Tensor:
+        """``(S, N)`` float32: the current pass's weights of a view's slots."""
+        if irls_eps is None:
+            return sl.weight.float()
+        return sl.irls.float().div_(irls_eps)
+
     X = world(depth, focal, R, t)
     bar = tqdm(total=iters, desc="global alignment", disable=not progress, unit="it")
     for it in range(iters + 1):
@@ -411,48 +424,64 @@ def global_align(
         moments = torch.zeros(n_edges, 4, 5, dtype=dt, device=dev)
         for v, sl in enumerate(slots):
             k = len(sl.edge)
-            wv = sl.weight if irls_eps is None else sl.weight / resid[v].clamp_min(irls_eps)
-            weighted = sl.pa * wv[:, None]
-            moments.index_add_(0, sl.edge, (weighted.view(4 * k, n) @ xa[v].T).view(k, 4, 5))
-            del weighted
+            wv = slot_weights(sl)
+            weighted = sl.pts * wv[:, None]
+            mom = torch.empty(k, 4, 5, dtype=dt, device=dev)
+            mom[:, :3] = (weighted.view(3 * k, n) @ xa[v].T).view(k, 3, 5)
+            mom[:, 3] = wv @ xa[v].T
+            moments.index_add_(0, sl.edge, mom)
+            del weighted, wv
         scales, Re, te = _edge_sims(moments)
-        # Residuals in world units: |p - (s R x + t)| / s.
+        # Residuals in world units: |p - (s R x + t)| / s; the IRLS weights of the next pass
+        # (weight * eps / max(r, eps), eps from this pass's loss) are made from them at once,
+        # so no residual is kept.
         G = torch.cat([scales[:, None, None] * Re, te[:, :, None]], 2)
         loss_sum = 0.0
+        resid = []
         for v, sl in enumerate(slots):
             k = len(sl.edge)
             q = (G[sl.edge].view(3 * k, 4) @ xa[v, :4]).view(k, 3, n)
-            torch.sub(sl.pa[:, :3], q, out=q)
+            torch.sub(sl.pts, q, out=q)
             # The norm over the (strided) coordinate rows as three contiguous passes: ~50x
             # faster than vector_norm(dim=1) here.
-            r = torch.mul(q[:, 0], q[:, 0], out=resid[v])
+            r = q[:, 0].square()
             r.addcmul_(q[:, 1], q[:, 1]).addcmul_(q[:, 2], q[:, 2]).sqrt_()
             r /= scales[sl.edge][:, None]
-            loss_sum += float(torch.dot(sl.weight.flatten(), resid[v].flatten()))
+            del q
+            loss_sum += float(torch.dot(sl.weight.float().flatten(), r.flatten()))
+            if robust:
+                resid.append(r)  # until this pass's loss (and so eps) is known
+            del r
         loss = loss_sum / max(total_weight, 1e-12)
         history.append({"iter": it, "loss": loss, "time": time.perf_counter() - t_start})
         if it == iters:
             break
+        # With ``robust``, IRLS weights w / max(r, eps) turn the squared fit into DUSt3R's
+        # distance; stored times eps (in [0, w]) so they fit float16.
+        if robust:
+            eps = 1e-2 * loss + 1e-12
+            for sl, r in zip(slots, resid):
+                r.clamp_min_(eps).reciprocal_().mul_(sl.weight.float()).mul_(eps)
+                sl.irls.copy_(r)
+            irls_eps = eps
+        del resid
         # 2. per-view targets: weighted means of the pair predictions in world units,
-        # Y_v = sum_slots w T_e^-1(p) / sum_slots w, one matrix product per view. With
-        # ``robust``, IRLS weights w / max(r, eps) turn the squared fit into DUSt3R's distance.
-        eps = 1e-2 * loss + 1e-12
+        # Y_v = sum_slots w T_e^-1(p) / sum_slots w, matrix products per view.
         Rinv = Re.transpose(1, 2) / scales[:, None, None]
-        C = torch.zeros(n_edges, 4, 4, dtype=dt, device=dev)
-        C[:, :3, :3] = Rinv
-        C[:, :3, 3] = -rotate(te[:, None], Rinv)[:, 0]
-        C[:, 3, 3] = 1
+        Cr = Rinv  # (E, 3, 3)
+        Ct = -rotate(te[:, None], Rinv)[:, 0]  # (E, 3)
         Y = torch.empty(n_views, 3, n, dtype=dt, device=dev)
         W = torch.empty(n_views, n, dtype=dt, device=dev)
-        irls_eps = eps if robust else None
         for v, sl in enumerate(slots):
             k = len(sl.edge)
-            wv = sl.weight if irls_eps is None else sl.weight / resid[v].clamp_min(irls_eps)
-            weighted = sl.pa * wv[:, None]
-            acc = C[sl.edge].permute(1, 0, 2).reshape(4, 4 * k) @ weighted.view(4 * k, n)
+            wv = slot_weights(sl)
+            weighted = sl.pts * wv[:, None]
+            acc = Cr[sl.edge].permute(1, 0, 2).reshape(3, 3 * k) @ weighted.view(3 * k, n)
+            acc.addmm_(Ct[sl.edge].T, wv)
             del weighted
-            W[v] = acc[3]
-            Y[v] = acc[:3] / acc[3].clamp_min(1e-12) + c[:, None]
+            W[v] = wv.sum(0)
+            del wv
+            Y[v] = acc / W[v].clamp_min(1e-12) + c[:, None]
         # 3. cameras: pose, focal and depth per view, depth eliminated in closed form (cost V*N,
         # not E*N); warm-started, so one Levenberg-Marquardt step per iteration after the first
         # Views are independent here: fitted a few at a time, the LM temporaries (some 800 bytes
