@@ -1,6 +1,7 @@
 """Global alignment at scale: exact synthetic pairs plus noise, for many views.
 
     python bench/large.py --views N [--graph swin-5] [--size 224] [--iters 14] [--noise 0.01]
+                          [--pair-dtype fp32|fp16]
 
 An indoor video trajectory of N views is rendered (``mono3r.data.synthetic``, an evaluation
 seed); the pairs of the graph get DUSt3R-layout pointmaps from the true depth and poses, each
@@ -40,7 +41,7 @@ def _reset_peak_rss() -> None:
         f.write("5")
 
 
-def child(views: int, graph: str, size: int, iters: int, noise: float) -> dict:
+def child(views: int, graph: str, size: int, iters: int, noise: float, pair_dtype: str = "fp32") -> dict:
     from mono3r.data.splits import EVAL
     from mono3r.data.synthetic import render_scene
     from mono3r.eval.metrics import relative_pose_errors
@@ -59,7 +60,8 @@ def child(views: int, graph: str, size: int, iters: int, noise: float) -> dict:
     scales = 0.5 + 1.5 * torch.rand(len(edges), generator=g, dtype=torch.float64)
     p1, p2 = pairs_from_ground_truth(depth, K, c2w, edges, scales, noise=noise, seed=0)
     conf = torch.full(p1.shape[:-1], 5.0)
-    pred = PairPredictions(torch.tensor(edges), p1.float(), p2.float(), conf, conf.clone())
+    store = {"fp32": torch.float32, "fp16": torch.float16}[pair_dtype]  # as run_pairs holds them
+    pred = PairPredictions(torch.tensor(edges), p1.to(store), p2.to(store), conf.to(store), conf.to(store))
     del p1, p2, depth
     pred_gb = sum(t.numel() * t.element_size() for t in (pred.pts1, pred.pts2, pred.conf1, pred.conf2)) / 1e9
     import gc
@@ -96,18 +98,19 @@ def main() -> int:
     p.add_argument("--size", type=int, default=224, help="image size (default 224)")
     p.add_argument("--iters", type=int, default=14, help="alignment iterations (default 14)")
     p.add_argument("--noise", type=float, default=0.01, help="noise, fraction of the depth (default 0.01)")
+    p.add_argument("--pair-dtype", choices=["fp32", "fp16"], default="fp32", help="predictions' precision")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.child:
-        print(json.dumps(child(a.views, a.graph, a.size, a.iters, a.noise)))
+        print(json.dumps(child(a.views, a.graph, a.size, a.iters, a.noise, a.pair_dtype)))
         return 0
     cmd = [sys.executable, __file__, "--child", "--views", str(a.views), "--graph", a.graph, "--size", str(a.size)]
-    cmd += ["--iters", str(a.iters), "--noise", str(a.noise)]
+    cmd += ["--iters", str(a.iters), "--noise", str(a.noise), "--pair-dtype", a.pair_dtype]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True)
     r = json.loads(out.stdout.strip().splitlines()[-1])
     added = r["peak_rss_gb"] - r["rss_before_gb"]
     head = f"{r['views']} views, {r['pairs']} pairs ({a.graph}), {a.size}x{a.size}"
-    print(f"{head}, {a.iters} iterations, {a.noise:g} noise")
+    print(f"{head}, {a.iters} iterations, {a.noise:g} noise, predictions in {a.pair_dtype}")
     print(f"  predictions        {r['pred_gb']:.2f} GB")
     print(f"  peak RSS           {r['peak_rss_gb']:.2f} GB ({r['peak_rss_gb'] / r['pred_gb']:.1f}x the predictions)")
     print(f"  added by alignment {added:.2f} GB ({added / r['pred_gb']:.1f}x the predictions)")

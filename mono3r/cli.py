@@ -49,6 +49,7 @@ def _cmd_reconstruct(args) -> int:
         device=args.device,
         dtype=args.dtype,
         half_heads=args.half_heads,
+        pair_dtype=args.pair_dtype,
         batch_size=args.batch_size,
         progress=not args.quiet,
     )
@@ -385,6 +386,12 @@ def build_parser() -> argparse.ArgumentParser:
         "IMAGES/gt.json when one folder with such a file is given",
     )
     rec.add_argument("--iters", type=_int_at_least(1), default=14, help="global-alignment iterations (default 14)")
+    rec.add_argument(
+        "--pair-dtype",
+        choices=["fp32", "fp16"],
+        default="fp32",
+        help="precision the pair predictions are held in until alignment (fp16: half their memory)",
+    )
     rec.add_argument(
         "--min-conf",
         type=_finite_float,

@@ -142,3 +142,17 @@ def test_camera_step_recovers_pose_and_focal_and_skips_empty_views():
     torch.testing.assert_close(f1[:2], torch.full((2,), f), atol=1e-2, rtol=0)
     torch.testing.assert_close(d1[:2], depth[:2], atol=1e-3, rtol=0)
     assert torch.equal(R1[2], R0[2]) and torch.equal(f1[2], torch.tensor(23.0))
+
+
+def test_float16_predictions_align_like_float32():
+    depth, K, c2w = _scene(n=6)
+    pairs = _pairs(depth, K, c2w, noise=0.01, graph="swin-2")
+    half = PairPredictions(pairs.edges, pairs.pts1.half(), pairs.pts2.half(), pairs.conf1.half(), pairs.conf2.half())
+    ref, res = global_align(pairs, iters=10), global_align(half, iters=10)
+    rot_ref, cerr_ref, _ = _pose_errors(ref, c2w)
+    rot, cerr, _ = _pose_errors(res, c2w)
+    # float16 rounding (~5e-4 relative) is far below the 1 % noise: the poses barely move
+    assert abs(rot - rot_ref) < 0.05 and rot < 1.0
+    f_ref, f = ref.focals.double(), res.focals.double()
+    assert ((f - f_ref).abs() / f_ref).max() < 2e-3
+    assert res.pts3d.dtype == torch.float32 and torch.isfinite(res.pts3d).all()

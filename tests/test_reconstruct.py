@@ -279,3 +279,28 @@ def test_half_precision_without_native_support_warns(photos, monkeypatch, dtype)
         rec.reconstruct(
             photos, checkpoint=tiny_checkpoints()["pairwise"], size=64, dtype=dtype, iters=1, progress=False
         )
+
+
+def test_pair_predictions_held_in_float16(photos, monkeypatch):
+    """--pair-dtype fp16: the pairs reach alignment in float16 and the cameras stay put."""
+    import importlib
+
+    rec = importlib.import_module("mono3r.multiview.reconstruct")
+
+    seen = []
+    real = rec.global_align
+
+    def spy(pred, **kw):
+        seen.append(pred.pts1.dtype)
+        return real(pred, **kw)
+
+    monkeypatch.setattr(rec, "global_align", spy)
+    ck = tiny_checkpoints()
+    kw = dict(checkpoint=ck["pairwise"], size=64, progress=False)
+    ref = rec.reconstruct(photos, **kw)
+    half = rec.reconstruct(photos, pair_dtype="fp16", **kw)
+    assert seen == [torch.float32, torch.float16]
+    assert np.abs(half.cam2world[:, :3, :3] - ref.cam2world[:, :3, :3]).max() < 0.02
+    assert np.allclose(half.K, ref.K, rtol=0.02)
+    with pytest.raises(ValueError, match="pair_dtype"):
+        rec.reconstruct(photos, pair_dtype="int8", **kw)

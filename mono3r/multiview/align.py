@@ -54,7 +54,8 @@ class PairPredictions:
     """Network outputs for ``E`` pairs of images of one size ``(H, W)``.
 
     edges ``(E, 2)`` long (view 1, view 2); pts1/pts2 ``(E, H, W, 3)`` both in view 1's frame;
-    conf1/conf2 ``(E, H, W)`` (>= 1).
+    conf1/conf2 ``(E, H, W)`` (>= 1). float32, or float16 to halve their memory (alignment
+    computes in float32 either way).
     """
 
     edges: torch.Tensor
@@ -322,7 +323,9 @@ def global_align(
         return _confidence_weight((pairs.conf1 if half == 0 else pairs.conf2)[e].reshape(n), min_conf)
 
     # ---- initialisation: maximum spanning tree -----------------------------------------
-    mean_conf = torch.stack([pairs.conf1.flatten(1).mean(1), pairs.conf2.flatten(1).mean(1)], 1).prod(1)
+    f32 = torch.float32  # predictions may be held in float16: reductions accumulate in float32
+    mean_conf = torch.stack([pairs.conf1.flatten(1).mean(1, dtype=f32), pairs.conf2.flatten(1).mean(1, dtype=f32)], 1)
+    mean_conf = mean_conf.prod(1)
     best: dict[tuple[int, int], tuple[float, int]] = {}
     edge_list = edges.tolist()
     for e, (i, j) in enumerate(edge_list):
@@ -395,7 +398,7 @@ def global_align(
         scale = torch.stack([1 / focal, 1 / focal, torch.ones_like(focal)], 1)[:, :, None]
         return torch.baddbmm(t[:, :, None], R, basis * (depth[:, None] * scale))
 
-    centre = (pairs.pts1.float().mean((1, 2)) + pairs.pts2.float().mean((1, 2))) / 2
+    centre = (pairs.pts1.mean((1, 2), dtype=f32) + pairs.pts2.mean((1, 2), dtype=f32)) / 2
     slots = _view_slots(pairs, n_views, min_conf, centre)
     total_weight = sum(float(sl.weight.float().sum()) for sl in slots)
     n_edges = edges.shape[0]

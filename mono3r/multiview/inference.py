@@ -58,9 +58,16 @@ def autocast_context(device: torch.device, dtype: str | None):
     return stack
 
 
-def pair_bytes(h: int, w: int) -> int:
-    """Bytes kept per pair (two pointmaps and two confidences, float32), plus alignment's copy."""
-    return 2 * (2 * h * w * 4 * 4)
+PAIR_DTYPES = {"fp32": torch.float32, "fp16": torch.float16}
+# float16 holds values up to 65504; DUSt3R confidences (1 + exp(c)) can exceed that.
+FP16_MAX = 65504.0
+
+
+def pair_bytes(h: int, w: int, pair_dtype: str = "fp32") -> int:
+    """Bytes kept per pair (two pointmaps and two confidences in ``pair_dtype``), plus alignment's
+    per-view copy (16 bytes per slot and pixel, whatever ``pair_dtype``)."""
+    item = PAIR_DTYPES[pair_dtype].itemsize
+    return 2 * h * w * 4 * item + 2 * h * w * 16
 
 
 @torch.no_grad()
@@ -73,15 +80,22 @@ def run_pairs(
     dtype: str | None = None,
     progress: bool = True,
     timings: dict | None = None,
+    pair_dtype: str = "fp32",
 ) -> PairPredictions:
     """``images (V, 3, H, W)`` in ``[-1, 1]`` -> predictions for ``pairs`` (list of (i, j)), or
     for the pairs ``pairs(encoding)`` returns once every image is encoded (a retrieval graph).
+
+    ``pair_dtype`` ``fp16`` holds the predictions in float16 (half the bytes; confidences
+    clamped to float16's largest value); ``dtype`` is the compute precision.
 
     The pairs are decoded with large activations kept in the heap
     (:func:`~mono3r.models.memory.activations_in_heap`)."""
     device = torch.device(device)
     v, _, h, w = images.shape
     timings = {} if timings is None else timings
+    if pair_dtype not in PAIR_DTYPES:
+        raise ValueError(f"pair_dtype {pair_dtype!r}: expected one of {sorted(PAIR_DTYPES)}")
+    store = PAIR_DTYPES[pair_dtype]
     staged = isinstance(model, StagedModel)
     if staged and (model.load_monocular is None) != (model.load_refiner is None):
         raise ValueError("a StagedModel needs both load_monocular and load_refiner, or neither (DUSt3R alone)")
@@ -141,11 +155,12 @@ def run_pairs(
     e = len(pairs)
     out = PairPredictions(
         edges=torch.tensor(pairs, dtype=torch.long),
-        pts1=torch.empty(e, h, w, 3),
-        pts2=torch.empty(e, h, w, 3),
-        conf1=torch.empty(e, h, w),
-        conf2=torch.empty(e, h, w),
+        pts1=torch.empty(e, h, w, 3, dtype=store),
+        pts2=torch.empty(e, h, w, 3, dtype=store),
+        conf1=torch.empty(e, h, w, dtype=store),
+        conf2=torch.empty(e, h, w, dtype=store),
     )
+    conf_max = FP16_MAX if store == torch.float16 else float("inf")
     # Only here: the heap's free memory stays mapped while active, which the loads above must not
     # see, and MoGe's maps at 224 px batches stay below glibc's 32 MiB anyway.
     with autocast_context(device, dtype), activations_in_heap():
@@ -158,7 +173,8 @@ def run_pairs(
                 res = pairwise.decode(cache[a], cache[b])
             sl = slice(k, k + len(idx))
             out.pts1[sl], out.pts2[sl] = res.pts1.float().cpu(), res.pts2.float().cpu()
-            out.conf1[sl], out.conf2[sl] = res.conf1.float().cpu(), res.conf2.float().cpu()
+            out.conf1[sl] = res.conf1.float().clamp(max=conf_max).cpu()
+            out.conf2[sl] = res.conf2.float().clamp(max=conf_max).cpu()
     timings["decode"] = time.perf_counter() - t0
     return out
 

@@ -15,7 +15,7 @@ from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
 from ..models.cpu_inference import WINOGRAD_MIN_CHANNELS, optimize_for_cpu_inference_
 from ..models.layers.precision import cpu_has_native, half_precision_compute
 from .align import global_align
-from .inference import StagedModel, distributed_world, pair_bytes, run_pairs_distributed
+from .inference import PAIR_DTYPES, StagedModel, distributed_world, pair_bytes, run_pairs_distributed
 from .pairs import image_descriptors, is_retrieval, make_pairs, max_images_for, retrieval_pairs
 
 
@@ -170,6 +170,7 @@ def reconstruct(
     batch_size: int = 2,
     memory_gb: float | None = None,
     progress: bool = True,
+    pair_dtype: str = "fp32",
 ) -> Scene | None:
     """Reconstruct a scene from images (a folder or a list of files). Under ``torchrun`` the
     pairs are spread over the ranks; rank 0 returns the scene, the others None.
@@ -185,10 +186,14 @@ def reconstruct(
 
     ``dtype`` 'bf16' / 'fp16' casts the transformer weights once; ``half_heads`` casts both
     branches' heads and the refiner too (faster, a little less accurate: see ``bench/multiview.py``).
+    ``pair_dtype`` 'fp16' holds the pair predictions in float16 until alignment (half their
+    memory; see ``bench/large.py --pair-dtype``).
     """
     timings = {}
     t0 = time.perf_counter()
     dtype = None if dtype == "fp32" else dtype  # the CLI's default spelling of "no half precision"
+    if pair_dtype not in PAIR_DTYPES:
+        raise ValueError(f"pair_dtype {pair_dtype!r}: expected one of {sorted(PAIR_DTYPES)}")
 
     def check_size(pairwise: PairwiseNet):
         trained = max(pairwise.cfg.img_size)
@@ -248,11 +253,13 @@ def reconstruct(
         pairs = make_pairs(len(views), graph)
         n_pairs = len(pairs)
     budget = (memory_gb if memory_gb is not None else _available_gb()) * 1e9
-    if n_pairs * pair_bytes(h, w) > 0.6 * budget:
-        allowed = max_images_for(graph, int(0.6 * budget / pair_bytes(h, w))) if not is_retrieval(graph) else "fewer"
+    per_pair = pair_bytes(h, w, pair_dtype)
+    if n_pairs * per_pair > 0.6 * budget:
+        allowed = max_images_for(graph, int(0.6 * budget / per_pair)) if not is_retrieval(graph) else "fewer"
         raise MemoryError(
-            f"{n_pairs} pairs of {h}x{w} need about {n_pairs * pair_bytes(h, w) / 1e9:.1f} GB; with "
-            f"{budget / 1e9:.1f} GB the '{graph}' graph allows about {allowed} images (try swin-5 or logwin-3)"
+            f"{n_pairs} pairs of {h}x{w} need about {n_pairs * per_pair / 1e9:.1f} GB; with "
+            f"{budget / 1e9:.1f} GB the '{graph}' graph allows about {allowed} images (try swin-5 or logwin-3"
+            + (", or --pair-dtype fp16)" if pair_dtype == "fp32" else ")")
         )
     images = torch.cat([v.img for v in views])
     # Weights cast to half (the staged path) compute in it outside autocast too.
@@ -268,6 +275,7 @@ def reconstruct(
             dtype=dtype,
             progress=progress and rank == 0,
             timings=timings,
+            pair_dtype=pair_dtype,
         )
     if pred is None:  # a rank other than 0: its share is with rank 0
         return None
