@@ -1,7 +1,7 @@
 """Global alignment at scale: exact synthetic pairs plus noise, for many views.
 
     python bench/large.py --views N [--graph swin-5] [--size 224] [--iters 14] [--noise 0.01]
-                          [--pair-dtype fp32|fp16]
+                          [--pair-dtype fp32|fp16] [--align-stride K]
 
 An indoor video trajectory of N views is rendered (``mono3r.data.synthetic``, an evaluation
 seed); the pairs of the graph get DUSt3R-layout pointmaps from the true depth and poses, each
@@ -41,7 +41,9 @@ def _reset_peak_rss() -> None:
         f.write("5")
 
 
-def child(views: int, graph: str, size: int, iters: int, noise: float, pair_dtype: str = "fp32") -> dict:
+def child(
+    views: int, graph: str, size: int, iters: int, noise: float, pair_dtype: str = "fp32", stride: int = 1
+) -> dict:
     from mono3r.data.splits import EVAL
     from mono3r.data.synthetic import render_scene
     from mono3r.eval.metrics import relative_pose_errors
@@ -73,7 +75,7 @@ def child(views: int, graph: str, size: int, iters: int, noise: float, pair_dtyp
     before = _status_gb("VmRSS")
     _reset_peak_rss()
     t0 = time.perf_counter()
-    res = global_align(pred, n_views=views, iters=iters)
+    res = global_align(pred, n_views=views, iters=iters, stride=stride)
     dt = time.perf_counter() - t0
     peak = _status_gb("VmHWM")
     rot, _ = relative_pose_errors(res.cam2world.double().numpy(), c2w.numpy())
@@ -99,18 +101,22 @@ def main() -> int:
     p.add_argument("--iters", type=int, default=14, help="alignment iterations (default 14)")
     p.add_argument("--noise", type=float, default=0.01, help="noise, fraction of the depth (default 0.01)")
     p.add_argument("--pair-dtype", choices=["fp32", "fp16"], default="fp32", help="predictions' precision")
+    p.add_argument("--align-stride", type=int, default=1, help="iterations on every K-th pixel (default 1)")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.child:
-        print(json.dumps(child(a.views, a.graph, a.size, a.iters, a.noise, a.pair_dtype)))
+        print(json.dumps(child(a.views, a.graph, a.size, a.iters, a.noise, a.pair_dtype, a.align_stride)))
         return 0
     cmd = [sys.executable, __file__, "--child", "--views", str(a.views), "--graph", a.graph, "--size", str(a.size)]
     cmd += ["--iters", str(a.iters), "--noise", str(a.noise), "--pair-dtype", a.pair_dtype]
+    cmd += ["--align-stride", str(a.align_stride)]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True)
     r = json.loads(out.stdout.strip().splitlines()[-1])
     added = r["peak_rss_gb"] - r["rss_before_gb"]
     head = f"{r['views']} views, {r['pairs']} pairs ({a.graph}), {a.size}x{a.size}"
-    print(f"{head}, {a.iters} iterations, {a.noise:g} noise, predictions in {a.pair_dtype}")
+    print(
+        f"{head}, {a.iters} iterations, {a.noise:g} noise, predictions in {a.pair_dtype}, align stride {a.align_stride}"
+    )
     print(f"  predictions        {r['pred_gb']:.2f} GB")
     print(f"  peak RSS           {r['peak_rss_gb']:.2f} GB ({r['peak_rss_gb'] / r['pred_gb']:.1f}x the predictions)")
     print(f"  added by alignment {added:.2f} GB ({added / r['pred_gb']:.1f}x the predictions)")

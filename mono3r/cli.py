@@ -50,6 +50,7 @@ def _cmd_reconstruct(args) -> int:
         dtype=args.dtype,
         half_heads=args.half_heads,
         pair_dtype=args.pair_dtype,
+        align_stride=args.align_stride,
         batch_size=args.batch_size,
         progress=not args.quiet,
     )
@@ -391,6 +392,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["fp32", "fp16"],
         default="fp32",
         help="precision the pair predictions are held in until alignment (fp16: half their memory)",
+    )
+    rec.add_argument(
+        "--align-stride",
+        type=_int_at_least(1),
+        default=1,
+        help="global alignment iterates on every K-th pixel, then fits all (K=2: ~4x less memory and time)",
     )
     rec.add_argument(
         "--min-conf",

@@ -156,3 +156,29 @@ def test_float16_predictions_align_like_float32():
     f_ref, f = ref.focals.double(), res.focals.double()
     assert ((f - f_ref).abs() / f_ref).max() < 2e-3
     assert res.pts3d.dtype == torch.float32 and torch.isfinite(res.pts3d).all()
+
+
+@pytest.mark.parametrize("stride", [2, 3])
+def test_strided_alignment_is_exact_on_exact_pairs(stride):
+    depth, K, c2w = _scene(n=5)
+    K[:, 0, 2], K[:, 1, 2] = 14.0, 13.0  # principal point off centre: the grid offsets must use it
+    pairs = _pairs(depth, K, c2w, graph="swin-2")
+    pp = K[:, :2, 2].float()
+    res = global_align(pairs, iters=10, principal_points=pp, stride=stride)
+    assert res.depth.shape == depth.shape and res.pts3d.shape == (*depth.shape, 3)
+    rot, cerr, s = _pose_errors(res, c2w)
+    assert rot < 0.1 and cerr < 2e-3, (rot, cerr)
+    assert ((res.focals.double() - 30).abs() / 30).max() < 1e-3
+    # every pixel, not only the grid's, gets its true depth (up to the global scale)
+    torch.testing.assert_close(res.depth.double() * s, depth, rtol=1e-3, atol=1e-3)
+    assert torch.equal(res.K[:, :2, 2], pp)
+
+
+def test_strided_alignment_with_noise_stays_close_to_full():
+    depth, K, c2w = _scene(n=6, seed=4)
+    pairs = _pairs(depth, K, c2w, noise=0.01, seed=4, graph="swin-2")
+    rot_full, c_full, _ = _pose_errors(global_align(pairs, iters=10), c2w)
+    rot, cerr, _ = _pose_errors(global_align(pairs, iters=10, stride=2), c2w)
+    assert rot < rot_full + 0.3 and cerr < c_full + 0.01, (rot, rot_full, cerr, c_full)
+    with pytest.raises(ValueError, match="stride"):
+        global_align(pairs, stride=0)

@@ -304,3 +304,5 @@ def test_pair_predictions_held_in_float16(photos, monkeypatch):
     assert np.allclose(half.K, ref.K, rtol=0.02)
     with pytest.raises(ValueError, match="pair_dtype"):
         rec.reconstruct(photos, pair_dtype="int8", **kw)
+    strided = rec.reconstruct(photos, align_stride=2, **kw)  # full-resolution depth all the same
+    assert strided.depth.shape == ref.depth.shape and np.isfinite(strided.pts3d).all()

@@ -87,19 +87,21 @@ class AlignResult:
         return self.K[:, 0, 0]
 
 
-def _pixel_offsets(h, w, pp, dtype, device):
-    """``(V, H, W)`` pixel-centre offsets ``a = u + 0.5 - cx``, ``b = v + 0.5 - cy``."""
-    u = torch.arange(w, dtype=dtype, device=device) + 0.5
-    v = torch.arange(h, dtype=dtype, device=device) + 0.5
+def _pixel_offsets(h, w, pp, dtype, device, stride: int = 1):
+    """``(V, H, W)`` pixel-centre offsets ``a = u + 0.5 - cx``, ``b = v + 0.5 - cy`` of a grid of
+    every ``stride``-th pixel (``u = stride * column``), in full-resolution pixels."""
+    u = torch.arange(w, dtype=dtype, device=device) * stride + 0.5
+    v = torch.arange(h, dtype=dtype, device=device) * stride + 0.5
     a = u[None, None, :] - pp[:, 0, None, None]
     b = v[None, :, None] - pp[:, 1, None, None]
     return a.expand(-1, h, -1), b.expand(-1, -1, w)
 
 
-def estimate_focal(pts_cam: torch.Tensor, weights: torch.Tensor, pp: torch.Tensor) -> torch.Tensor:
-    """Least-squares focal ``(V,)`` from camera-frame pointmaps ``(V, H, W, 3)`` (z > 0 used)."""
+def estimate_focal(pts_cam: torch.Tensor, weights: torch.Tensor, pp: torch.Tensor, stride: int = 1) -> torch.Tensor:
+    """Least-squares focal ``(V,)`` from camera-frame pointmaps ``(V, H, W, 3)`` (z > 0 used) on
+    a grid of every ``stride``-th pixel (focal and ``pp`` in full-resolution pixels)."""
     v, h, w, _ = pts_cam.shape
-    a, b = _pixel_offsets(h, w, pp, pts_cam.dtype, pts_cam.device)
+    a, b = _pixel_offsets(h, w, pp, pts_cam.dtype, pts_cam.device, stride)
     z = pts_cam[..., 2]
     ok = (z > 1e-8) & (weights > 0)
     x, y = pts_cam[..., 0] / z.clamp_min(1e-8), pts_cam[..., 1] / z.clamp_min(1e-8)
@@ -297,12 +299,27 @@ def global_align(
     robust: bool = True,
     camera_steps: int = 1,
     progress: bool = False,
+    stride: int = 1,
 ) -> AlignResult:
     """Align ``pairs`` into one world. ``known_focals (V,)`` px and ``known_cam2world (V, 4, 4)``
-    are kept fixed; ``principal_points (V, 2)`` px (default: the image centre)."""
+    are kept fixed; ``principal_points (V, 2)`` px (default: the image centre).
+
+    ``stride`` k > 1 runs the iterations on every k-th pixel of every k-th row (about k^2 less
+    memory and time); then every pixel gets its target and depth at full resolution, and the
+    cameras take :data:`FULL_RESOLUTION_STEPS` more steps on all pixels
+    (:func:`_full_resolution`). Exact pairs give the exact answer at any stride."""
     t_start = time.perf_counter()
     n_views = n_views or pairs.num_views
     edges = pairs.edges.long()
+    if not (isinstance(stride, int) and stride >= 1):
+        raise ValueError(f"stride={stride!r}: expected an integer >= 1")
+    full = pairs
+    full_h, full_w = pairs.pts1.shape[1:3]
+    if stride > 1:
+        # Strided views of the predictions: the per-view slots below copy only these pixels.
+        pairs = PairPredictions(
+            pairs.edges, *(t[:, ::stride, ::stride] for t in (pairs.pts1, pairs.pts2, pairs.conf1, pairs.conf2))
+        )
     h, w = pairs.pts1.shape[1:3]
     n = h * w
     dev, dt = pairs.pts1.device, torch.float32
@@ -312,9 +329,9 @@ def global_align(
     pp = (
         principal_points.to(dt)
         if principal_points is not None
-        else torch.tensor([[w / 2, h / 2]], dtype=dt).expand(n_views, 2)
+        else torch.tensor([[full_w / 2, full_h / 2]], dtype=dt).expand(n_views, 2)
     )
-    a, b = (t.reshape(n_views, n) for t in _pixel_offsets(h, w, pp, dt, dev))
+    a, b = (t.reshape(n_views, n) for t in _pixel_offsets(h, w, pp, dt, dev, stride))
 
     def points(e: int, half: int) -> torch.Tensor:
         return (pairs.pts1 if half == 0 else pairs.pts2)[e].reshape(n, 3).float()
@@ -371,13 +388,13 @@ def global_align(
             best_score[i] = mean_conf[e]
             pts_cam[i], wcam[i] = points(e, 0), weight(e, 0)
     # Focal lengths outside ~3..157 degrees of field of view are not cameras; bound them.
-    focal_range = (0.1 * max(h, w), 20.0 * max(h, w))
+    focal_range = (0.1 * max(full_h, full_w), 20.0 * max(full_h, full_w))
     if known_focals is not None:
         focal = known_focals.to(dt).clone()
     else:
-        focal = estimate_focal(pts_cam.reshape(n_views, h, w, 3), wcam.reshape(n_views, h, w), pp)
+        focal = estimate_focal(pts_cam.reshape(n_views, h, w, 3), wcam.reshape(n_views, h, w), pp, stride)
         no_cam = best_score < 0
-        focal[no_cam] = float(max(h, w))
+        focal[no_cam] = float(max(full_h, full_w))
         focal = focal.clamp(*focal_range)
     # Pose and depth from the Sim(3) between the camera-frame points and the world points.
     sim = umeyama(pts_cam, X, wcam)
@@ -517,6 +534,27 @@ def global_align(
         bar.update(1)
         bar.set_postfix(loss=f"{loss:.5f}")
     bar.close()
+    if stride > 1:
+        del slots
+        R, t, focal, depth = _full_resolution(
+            full,
+            n_views,
+            centre,
+            c,
+            (scales, Re, te),
+            1e-2 * loss + 1e-12 if robust else None,
+            (R, t, focal),
+            depth.reshape(n_views, h, w),
+            stride,
+            pp,
+            min_conf,
+            fit_pose=known_cam2world is None,
+            fit_focal=known_focals is None,
+            focal_range=focal_range,
+        )
+        h, w = full_h, full_w
+        X = _world_points(depth, focal, R, t, pp, h, w)
+        history.append({"iter": "full resolution", "loss": float("nan"), "time": time.perf_counter() - t_start})
 
     K = torch.zeros(n_views, 3, 3, dtype=dt)
     K[:, 0, 0] = K[:, 1, 1] = focal
@@ -529,10 +567,99 @@ def global_align(
         K=K,
         depth=depth.reshape(n_views, h, w),
         pts3d=X.transpose(1, 2).reshape(n_views, h, w, 3),
-        conf=_max_confidence(pairs, n_views).reshape(n_views, h, w),
+        conf=_max_confidence(full, n_views).reshape(n_views, h, w),
         edge_scale=scales,
         history=history,
     )
+
+
+# Camera steps on all pixels after strided iterations (global_align's ``stride``).
+FULL_RESOLUTION_STEPS = 3
+
+
+def _world_points(depth, focal, R, t, pp, h, w, stride: int = 1) -> torch.Tensor:
+    """``(V, 3, N)`` world points of ``depth (V, N)`` on the (strided) pixel grid."""
+    a, b = (x.reshape(len(depth), -1) for x in _pixel_offsets(h, w, pp, depth.dtype, depth.device, stride))
+    cam = torch.stack([a / focal[:, None], b / focal[:, None], torch.ones_like(a)], 1) * depth[:, None]
+    return torch.baddbmm(t[:, :, None], R, cam)
+
+
+def _full_resolution(
+    pairs: PairPredictions,
+    n_views: int,
+    centre: torch.Tensor,
+    c: torch.Tensor,
+    sims: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    eps: float | None,
+    cameras: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    grid_depth: torch.Tensor,
+    stride: int,
+    pp: torch.Tensor,
+    min_conf: float,
+    fit_pose: bool,
+    fit_focal: bool,
+    focal_range: tuple[float, float],
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """After iterations on a strided grid: every pixel's target from the last pair Sim(3)s
+    (``sims``: world centred on ``c`` -> pair frame centred on ``centre``), read straight from
+    the predictions one slot at a time (no per-view copy), then depth for every pixel and
+    :data:`FULL_RESOLUTION_STEPS` camera steps on all of them. With ``eps`` (robust), the targets
+    are made twice: with the confidence weights, then with IRLS weights from the residuals of
+    the first pass's points. Returns ``(R, t, focal, depth (V, N))``."""
+    R, t, focal = cameras
+    h, w = pairs.pts1.shape[1:3]
+    n, dt = h * w, torch.float32
+    scales, Re, te = sims
+    Rinv = Re.transpose(1, 2) / scales[:, None, None]
+    Ct = -rotate(te[:, None], Rinv)[:, 0]
+    G = torch.cat([scales[:, None, None] * Re, te[:, :, None]], 2)
+    halves: list[list[tuple[int, int]]] = [[] for _ in range(n_views)]
+    for e, (i, j) in enumerate(pairs.edges.tolist()):
+        halves[i].append((e, 0))
+        halves[j].append((e, 1))
+    a, b = (x.reshape(n_views, n) for x in _pixel_offsets(h, w, pp, dt, R.device))
+
+    def targets(X: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        Y = torch.empty(n_views, 3, n, dtype=dt)
+        Wt = torch.empty(n_views, n, dtype=dt)
+        for v in range(n_views):
+            acc = torch.zeros(3, n, dtype=dt)
+            wsum = torch.zeros(n, dtype=dt)
+            xa = None if X is None else torch.cat([X[v] - c[:, None], torch.ones(1, n, dtype=dt)])
+            for e, half in halves[v]:
+                pts = (pairs.pts1 if half == 0 else pairs.pts2)[e].reshape(n, 3).T.float() - centre[e][:, None]
+                wv = _confidence_weight((pairs.conf1 if half == 0 else pairs.conf2)[e].reshape(n), min_conf)
+                if xa is not None:
+                    r = (pts - G[e] @ xa).norm(dim=0) / scales[e]
+                    wv = wv / r.clamp_min(eps)
+                acc.addmm_(Rinv[e], pts * wv).addcmul_(Ct[e][:, None], wv[None])
+                wsum += wv
+            Wt[v] = wsum
+            Y[v] = acc / wsum.clamp_min(1e-12) + c[:, None]
+        return Y, Wt
+
+    per_chunk = max(1, CAMERA_FIT_PIXELS // n)
+    chunks = [slice(v, min(v + per_chunk, n_views)) for v in range(0, n_views, per_chunk)]
+    # Pixels no pair weighs keep the grid's depth, repeated over each stride x stride block.
+    depth = grid_depth.repeat_interleave(stride, 1).repeat_interleave(stride, 2)[:, :h, :w].reshape(n_views, n)
+
+    def fit(Y, Wt, steps):
+        nonlocal R, t, focal, depth
+        fits = [
+            _fit_cameras(Y[sl], Wt[sl], a[sl], b[sl], R[sl], t[sl], focal[sl], steps, fit_pose, fit_focal, focal_range)
+            for sl in chunks
+        ]
+        R, t, f_new, d_new = (torch.cat(parts) for parts in zip(*fits))
+        depth = torch.where(Wt > 0, d_new, depth)
+        if fit_focal:
+            focal = f_new
+
+    Y, Wt = targets(None)
+    if eps is not None:
+        fit(Y, Wt, 0)  # depth at the grid's cameras, for the residuals of the IRLS weights
+        Y, Wt = targets(_world_points(depth, focal, R, t, pp, h, w))
+    fit(Y, Wt, FULL_RESOLUTION_STEPS)
+    return R, t, focal, depth
 
 
 def _max_confidence(pairs: PairPredictions, n_views: int) -> torch.Tensor:

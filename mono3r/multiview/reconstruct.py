@@ -171,6 +171,7 @@ def reconstruct(
     memory_gb: float | None = None,
     progress: bool = True,
     pair_dtype: str = "fp32",
+    align_stride: int = 1,
 ) -> Scene | None:
     """Reconstruct a scene from images (a folder or a list of files). Under ``torchrun`` the
     pairs are spread over the ranks; rank 0 returns the scene, the others None.
@@ -187,7 +188,8 @@ def reconstruct(
     ``dtype`` 'bf16' / 'fp16' casts the transformer weights once; ``half_heads`` casts both
     branches' heads and the refiner too (faster, a little less accurate: see ``bench/multiview.py``).
     ``pair_dtype`` 'fp16' holds the pair predictions in float16 until alignment (half their
-    memory; see ``bench/large.py --pair-dtype``).
+    memory; see ``bench/large.py --pair-dtype``). ``align_stride`` k runs global alignment's
+    iterations on every k-th pixel, then fits every pixel (:func:`global_align`'s ``stride``).
     """
     timings = {}
     t0 = time.perf_counter()
@@ -280,7 +282,7 @@ def reconstruct(
     if pred is None:  # a rank other than 0: its share is with rank 0
         return None
     t0 = time.perf_counter()
-    res = global_align(pred, n_views=len(views), iters=iters, progress=progress)
+    res = global_align(pred, n_views=len(views), iters=iters, progress=progress, stride=align_stride)
     timings["global alignment"] = time.perf_counter() - t0
     rgb = np.stack([v.rgb for v in views])
     conf = res.conf.numpy()
