@@ -51,6 +51,7 @@ def _cmd_reconstruct(args) -> int:
         half_heads=args.half_heads,
         pair_dtype=args.pair_dtype,
         align_stride=args.align_stride,
+        cache=args.cache,
         batch_size=args.batch_size,
         progress=not args.quiet,
     )
@@ -398,6 +399,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=_int_at_least(1),
         default=1,
         help="global alignment iterates on every K-th pixel, then fits all (K=2: ~4x less memory and time)",
+    )
+    rec.add_argument(
+        "--cache",
+        metavar="DIR",
+        help="write encodings and pair predictions to DIR as they are made; a killed run resumes from them",
     )
     rec.add_argument(
         "--min-conf",

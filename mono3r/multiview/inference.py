@@ -25,6 +25,7 @@ from ..models.layers.precision import half_precision_compute
 from ..models.memory import activations_in_heap, return_memory_to_os, weights_in_own_pages
 from ..models.mono3r import decode_and_refine, monocular_prediction
 from .align import PairPredictions
+from .cache import InferenceCache
 
 
 @dataclass
@@ -81,12 +82,15 @@ def run_pairs(
     progress: bool = True,
     timings: dict | None = None,
     pair_dtype: str = "fp32",
+    cache: InferenceCache | None = None,
 ) -> PairPredictions:
     """``images (V, 3, H, W)`` in ``[-1, 1]`` -> predictions for ``pairs`` (list of (i, j)), or
     for the pairs ``pairs(encoding)`` returns once every image is encoded (a retrieval graph).
 
     ``pair_dtype`` ``fp16`` holds the predictions in float16 (half the bytes; confidences
-    clamped to float16's largest value); ``dtype`` is the compute precision.
+    clamped to float16's largest value); ``dtype`` is the compute precision. With ``cache``
+    (:class:`~mono3r.multiview.cache.InferenceCache`), encodings and pair predictions are
+    written as they are made and read back instead of recomputed: a killed run resumes.
 
     The pairs are decoded with large activations kept in the heap
     (:func:`~mono3r.models.memory.activations_in_heap`)."""
@@ -110,7 +114,11 @@ def run_pairs(
 
     # 1. monocular branch (Mono3R only), every image
     mono, mono_dim = None, 0
-    if (staged and model.load_monocular is not None) or isinstance(model, Mono3R):
+    cached = cache.load_encodings() if cache is not None else None
+    if cached is not None:
+        encoding, mono = cached
+        mono_dim = 0 if mono is None else mono.feature.shape[1]
+    elif (staged and model.load_monocular is not None) or isinstance(model, Mono3R):
         monocular = load("monocular", model.load_monocular) if staged else model.monocular.to(device).eval()
         mono_dim = Mono3R.mono_feature_dim(monocular)
         t0 = time.perf_counter()
@@ -128,9 +136,12 @@ def run_pairs(
     else:
         pairwise = (model.pairwise if isinstance(model, Mono3R) else model).to(device).eval()
     t0 = time.perf_counter()
-    with autocast_context(device, dtype):
-        bar = tqdm(chunks, desc="encode images", disable=not progress, unit="batch")
-        encoding = PairwiseEncoding.cat([pairwise.encode(c) for c in bar])
+    if cached is None:
+        with autocast_context(device, dtype):
+            bar = tqdm(chunks, desc="encode images", disable=not progress, unit="batch")
+            encoding = PairwiseEncoding.cat([pairwise.encode(c) for c in bar])
+        if cache is not None:
+            cache.save_encodings(encoding, mono)
     if staged:
         pairwise.release_encoder_()
         return_memory_to_os()
@@ -145,36 +156,46 @@ def run_pairs(
 
     # 3. pairs
     refiner = None
-    cache: PairwiseEncoding | ImageCache = encoding
+    per_image: PairwiseEncoding | ImageCache = encoding
     if mono is not None:
         refiner = load("refiner", model.load_refiner, pairwise, mono_dim) if staged else model.refiner.to(device).eval()
         # the refiner reads the mono features in its own precision: cast once, not per pair
         mono = MonoPrediction(mono.points, mono.valid, mono.feature.to(refiner.dtype))
-        cache = ImageCache(images.to(device), encoding, mono)
+        per_image = ImageCache(images.to(device), encoding, mono)
     t0 = time.perf_counter()
     e = len(pairs)
-    out = PairPredictions(
-        edges=torch.tensor(pairs, dtype=torch.long),
-        pts1=torch.empty(e, h, w, 3, dtype=store),
-        pts2=torch.empty(e, h, w, 3, dtype=store),
-        conf1=torch.empty(e, h, w, dtype=store),
-        conf2=torch.empty(e, h, w, dtype=store),
-    )
+    if cache is not None:
+        files = cache.open_pairs(pairs, h, w, store)
+        done = files.pop("done")
+        out = PairPredictions(edges=torch.tensor(pairs, dtype=torch.long).reshape(-1, 2), **files)
+    else:
+        done = None
+        out = PairPredictions(
+            edges=torch.tensor(pairs, dtype=torch.long),
+            pts1=torch.empty(e, h, w, 3, dtype=store),
+            pts2=torch.empty(e, h, w, 3, dtype=store),
+            conf1=torch.empty(e, h, w, dtype=store),
+            conf2=torch.empty(e, h, w, dtype=store),
+        )
     conf_max = FP16_MAX if store == torch.float16 else float("inf")
     # Only here: the heap's free memory stays mapped while active, which the loads above must not
     # see, and MoGe's maps at 224 px batches stay below glibc's 32 MiB anyway.
     with autocast_context(device, dtype), activations_in_heap():
         for k in tqdm(range(0, e, batch_size), desc="decode pairs", disable=not progress, unit="batch"):
+            if done is not None and bool(done[k : k + batch_size].all()):
+                continue  # decoded by an earlier run into the cache
             idx = out.edges[k : k + batch_size]
             a, b = idx[:, 0].to(device), idx[:, 1].to(device)
             if refiner is not None:
-                res = decode_and_refine(pairwise, refiner, cache[a], cache[b])
+                res = decode_and_refine(pairwise, refiner, per_image[a], per_image[b])
             else:
-                res = pairwise.decode(cache[a], cache[b])
+                res = pairwise.decode(per_image[a], per_image[b])
             sl = slice(k, k + len(idx))
             out.pts1[sl], out.pts2[sl] = res.pts1.float().cpu(), res.pts2.float().cpu()
             out.conf1[sl] = res.conf1.float().clamp(max=conf_max).cpu()
             out.conf2[sl] = res.conf2.float().clamp(max=conf_max).cpu()
+            if cache is not None:
+                cache.mark_done(sl.start, sl.start + len(idx))
     timings["decode"] = time.perf_counter() - t0
     return out
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -155,6 +156,25 @@ def _common_crop(views: list[View]) -> tuple[list[View], bool]:
     return out, True
 
 
+def _checkpoint_identity(ckpt) -> str | None:
+    from .cache import file_identity
+
+    if ckpt is None:
+        return None
+    return file_identity(ckpt) if Path(ckpt).exists() else str(ckpt)
+
+
+def _module_digest(model: torch.nn.Module) -> str:
+    """SHA-256 over a module's state (names, shapes, bytes): a model passed in has no file."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for k, v in model.state_dict().items():
+        h.update(f"{k}{tuple(v.shape)}{v.dtype}".encode())
+        h.update(v.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
 def reconstruct(
     inputs,
     checkpoint=None,
@@ -172,6 +192,7 @@ def reconstruct(
     progress: bool = True,
     pair_dtype: str = "fp32",
     align_stride: int = 1,
+    cache=None,
 ) -> Scene | None:
     """Reconstruct a scene from images (a folder or a list of files). Under ``torchrun`` the
     pairs are spread over the ranks; rank 0 returns the scene, the others None.
@@ -190,6 +211,9 @@ def reconstruct(
     ``pair_dtype`` 'fp16' holds the pair predictions in float16 until alignment (half their
     memory; see ``bench/large.py --pair-dtype``). ``align_stride`` k runs global alignment's
     iterations on every k-th pixel, then fits every pixel (:func:`global_align`'s ``stride``).
+    ``cache`` (a folder): encodings and pair predictions are written there as they are made, and
+    a run killed part-way resumes from them with the same result
+    (:class:`~mono3r.multiview.cache.InferenceCache`).
     """
     timings = {}
     t0 = time.perf_counter()
@@ -208,6 +232,7 @@ def reconstruct(
         if checkpoint is None:
             checkpoint = DEFAULT_MODEL
         checkpoint, mono = resolve_hub(checkpoint), resolve_hub(mono)
+        model_id = [_checkpoint_identity(checkpoint), _checkpoint_identity(mono)]
         if size is None:
             size = trained_size(checkpoint)
         # Our own copy, loaded one branch at a time (see StagedModel). Half precision casts the
@@ -229,6 +254,7 @@ def reconstruct(
         dtype = None
     else:
         half = None  # autocast_context in run_pairs handles dtype for a model given in float32
+        model_id = _module_digest(model) if cache is not None else None
         net = model.pairwise if isinstance(model, Mono3R) else model
         size = size or max(net.cfg.img_size)
         check_size(net)
@@ -266,7 +292,23 @@ def reconstruct(
     images = torch.cat([v.img for v in views])
     # Weights cast to half (the staged path) compute in it outside autocast too.
     # Under torchrun the pairs are split over the ranks; rank 0 gathers them and aligns.
-    rank, _ = distributed_world()
+    rank, world = distributed_world()
+    inference_cache = None
+    if cache is not None:
+        if world > 1:
+            raise ValueError("--cache is for one process; under torchrun leave it out")
+        from .cache import InferenceCache, tensor_digest
+
+        fingerprint = {
+            "images": tensor_digest(images),
+            "names": [v.name for v in views],
+            "model": model_id,
+            "size": [h, w],
+            "dtype": dtype or "fp32",
+            "pair_dtype": pair_dtype,
+            "graph": graph,
+        }
+        inference_cache = InferenceCache(cache, fingerprint)
     with half_precision_compute(device, half):
         pred = run_pairs_distributed(
             model,
@@ -278,6 +320,7 @@ def reconstruct(
             progress=progress and rank == 0,
             timings=timings,
             pair_dtype=pair_dtype,
+            **({"cache": inference_cache} if inference_cache is not None else {}),
         )
     if pred is None:  # a rank other than 0: its share is with rank 0
         return None
