@@ -172,6 +172,24 @@ def _view_slots(pairs: PairPredictions, n_views: int, min_conf: float, centre: t
     return slots
 
 
+def _slot_residuals(sl: _ViewSlots, G: torch.Tensor, xa: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
+    """``(S, N)`` distances ``|p - (s R x + t)| / s`` (world units) of one view's slots, from the
+    pair Sim(3)s ``G (E, 3, 4) = [s R | t]`` and the view's centred world points ``xa (>=4, N)``
+    (rows x, y, z, 1)."""
+    k, n = len(sl.edge), sl.pts.shape[-1]
+    q = (G[sl.edge].view(3 * k, 4) @ xa[:4]).view(k, 3, n)
+    torch.sub(sl.pts, q, out=q)
+    # The norm over the (strided) coordinate rows as three contiguous passes: ~50x faster than
+    # vector_norm(dim=1) here.
+    r = q[:, 0].square()
+    r.addcmul_(q[:, 1], q[:, 1]).addcmul_(q[:, 2], q[:, 2]).sqrt_()
+    return r.div_(scales[sl.edge][:, None])
+
+
+def _weighted_sum(sl: _ViewSlots, r: torch.Tensor) -> float:
+    return float(torch.dot(sl.weight.float().flatten(), r.flatten()))
+
+
 def _edge_sims(moments: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-edge Sim(3) ``(s (E,), R (E, 3, 3), t (E, 3))`` from raw weighted sums ``(E, 4, 5)``:
     ``[sum w p x^T, sum w p, .]`` over ``[sum w x^T, sum w, sum w |x|^2]`` (``p`` pair points,
@@ -420,9 +438,10 @@ def global_align(
     total_weight = sum(float(sl.weight.float().sum()) for sl in slots)
     n_edges = edges.shape[0]
     # Kept per slot across iterations: the points, the weights and the IRLS weights (1x the
-    # pair predictions in all); each pass's residuals (0.25x) live until its loss is known.
-    # The float32 weights and the weighted points are made and dropped one view at a time.
+    # pair predictions in all). The float32 weights, residuals and weighted points are made and
+    # dropped one view at a time.
     irls_eps = None  # the eps of the IRLS weights in sl.irls; None: they are the plain weights
+    prev_loss = None  # the last pass's loss (robust: sets the IRLS floor eps)
     history = []
     per_chunk = max(1, CAMERA_FIT_PIXELS // n)
     view_chunks = [slice(v, min(v + per_chunk, n_views)) for v in range(0, n_views, per_chunk)]
@@ -452,39 +471,31 @@ def global_align(
             moments.index_add_(0, sl.edge, mom)
             del weighted, wv
         scales, Re, te = _edge_sims(moments)
-        # Residuals in world units: |p - (s R x + t)| / s; the IRLS weights of the next pass
-        # (weight * eps / max(r, eps), eps from this pass's loss) are made from them at once,
-        # so no residual is kept.
+        # Residuals in world units: |p - (s R x + t)| / s, and from them the IRLS weights.
         G = torch.cat([scales[:, None, None] * Re, te[:, :, None]], 2)
+        # With ``robust``, IRLS weights w / max(r, eps) turn the squared fit into DUSt3R's
+        # distance. eps follows the loss; the previous pass's loss is used, so each view's
+        # weights are made as soon as its residuals are (no residuals are kept). They are stored
+        # times eps (in [0, w]) so they fit float16. The first pass takes its own loss: one more
+        # sweep over the residuals, once.
+        if robust and prev_loss is None:
+            prev_loss = sum(_weighted_sum(sl, _slot_residuals(sl, G, xa[v], scales)) for v, sl in enumerate(slots))
+            prev_loss /= max(total_weight, 1e-12)
+        eps = 1e-2 * prev_loss + 1e-12 if robust else None
         loss_sum = 0.0
-        resid = []
         for v, sl in enumerate(slots):
-            k = len(sl.edge)
-            q = (G[sl.edge].view(3 * k, 4) @ xa[v, :4]).view(k, 3, n)
-            torch.sub(sl.pts, q, out=q)
-            # The norm over the (strided) coordinate rows as three contiguous passes: ~50x
-            # faster than vector_norm(dim=1) here.
-            r = q[:, 0].square()
-            r.addcmul_(q[:, 1], q[:, 1]).addcmul_(q[:, 2], q[:, 2]).sqrt_()
-            r /= scales[sl.edge][:, None]
-            del q
-            loss_sum += float(torch.dot(sl.weight.float().flatten(), r.flatten()))
-            if robust:
-                resid.append(r)  # until this pass's loss (and so eps) is known
+            r = _slot_residuals(sl, G, xa[v], scales)
+            loss_sum += _weighted_sum(sl, r)
+            if robust and it < iters:
+                r.clamp_min_(eps).reciprocal_().mul_(sl.weight.float()).mul_(eps)
+                sl.irls.copy_(r)
             del r
+        irls_eps = eps
         loss = loss_sum / max(total_weight, 1e-12)
+        prev_loss = loss
         history.append({"iter": it, "loss": loss, "time": time.perf_counter() - t_start})
         if it == iters:
             break
-        # With ``robust``, IRLS weights w / max(r, eps) turn the squared fit into DUSt3R's
-        # distance; stored times eps (in [0, w]) so they fit float16.
-        if robust:
-            eps = 1e-2 * loss + 1e-12
-            for sl, r in zip(slots, resid):
-                r.clamp_min_(eps).reciprocal_().mul_(sl.weight.float()).mul_(eps)
-                sl.irls.copy_(r)
-            irls_eps = eps
-        del resid
         # 2. per-view targets: weighted means of the pair predictions in world units,
         # Y_v = sum_slots w T_e^-1(p) / sum_slots w, matrix products per view.
         Rinv = Re.transpose(1, 2) / scales[:, None, None]
@@ -542,7 +553,7 @@ def global_align(
             centre,
             c,
             (scales, Re, te),
-            1e-2 * loss + 1e-12 if robust else None,
+            1e-2 * prev_loss + 1e-12 if robust else None,
             (R, t, focal),
             depth.reshape(n_views, h, w),
             stride,

@@ -1,0 +1,131 @@
+"""The paper's ablation table in miniature (its Table "Ablation study"), rerun by one command.
+
+    python bench/ablation.py --pairwise P.safetensors --monocular M.safetensors --data DIR [--data DIR2] \
+        [--steps 120] [--batch-size 8] [--limit 12] [--out runs/ablation] [--rows N=1,N=2,...]
+
+Each row is one ``mono3r train --stage mono3r`` run from the same pairwise and monocular
+checkpoints with the same budget (steps, batch, learning rate, data, seed); only what the row
+varies differs:
+
+| row | what it varies |
+| --- | --- |
+| N=1 .. N=4 | refinement iterations N (last 2 decoder blocks + heads + refiner trained) |
+| Opt.1 | heads + refiner trained (no decoder block) |
+| Opt.2 | the refiner alone |
+
+Then every row is scored in one ``mono3r eval --benchmark synthetic-heldout`` pass (resumable:
+finished sequences are kept) and ``docs/ablation.md`` is written: pose (mAA@30, RRA@15,
+RTA@15), depth AbsRel overall and on textureless / repetitive pixels, and training time. A row
+whose run folder already holds its final step is not retrained. The paper's Variant 1 (mono
+pointmap as 3 extra input channels) and Variant 2 (decoder-level fusion of mono features) need
+architectures this repository does not build; the table lists them as such.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+ROWS = {
+    "N=1": ["--refine-iters", "1"],
+    "N=2": ["--refine-iters", "2"],
+    "N=3": ["--refine-iters", "3"],
+    "N=4": ["--refine-iters", "4"],
+    "Opt.1": ["--refine-iters", "2", "--trainable", "heads-refiner"],
+    "Opt.2": ["--refine-iters", "2", "--trainable", "refiner"],
+}
+NOT_BUILT = {
+    "Variant 1": "mono pointmap concatenated to the image (6-channel patch embedding): not built",
+    "Variant 2": "decoder-level fusion of mono features: not built",
+}
+COLUMNS = ["mAA@30", "RRA@15", "RTA@15", "absrel@all", "absrel@textureless", "absrel@repetitive"]
+
+
+def _folder(row: str) -> str:
+    return row.replace("=", "").replace(".", "")
+
+
+def _finished(run: Path, steps: int) -> bool:
+    info = run / "run.json"
+    return info.is_file() and json.loads(info.read_text())["position"]["step"] >= steps
+
+
+def _train_time(run: Path) -> float:
+    from mono3r.train.ship import _segments
+
+    log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines() if x.strip()]
+    return sum(_segments(log))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--pairwise", required=True, help="the trained pairwise checkpoint every row starts from")
+    p.add_argument("--monocular", required=True, help="the trained (frozen) monocular checkpoint")
+    p.add_argument("--data", action="append", required=True, help="training data (repeatable, DIR[:WEIGHT])")
+    p.add_argument("--steps", type=int, default=120, help="optimizer steps per row (default 120)")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--refiner-lr-mult", type=float, default=1.0)
+    p.add_argument("--limit", type=int, default=12, help="held-out sequences scored (default 12 of 36)")
+    p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated rows of {', '.join(ROWS)}")
+    p.add_argument("--out", default=str(REPO / "runs" / "ablation"))
+    p.add_argument("--doc", default=str(REPO / "docs" / "ablation.md"))
+    a = p.parse_args(argv)
+    rows = [r.strip() for r in a.rows.split(",") if r.strip()]
+    unknown = [r for r in rows if r not in ROWS]
+    if unknown:
+        p.error(f"--rows: unknown {unknown}; expected some of {list(ROWS)}")
+    out = Path(a.out)
+    runs = {r: out / _folder(r) for r in rows}
+    for r in rows:
+        if _finished(runs[r], a.steps):
+            print(f"{r}: already trained ({runs[r]})")
+            continue
+        cmd = [sys.executable, "-m", "mono3r.cli", "train", "--stage", "mono3r", "--pairwise", a.pairwise]
+        cmd += ["--monocular", a.monocular, "--out", str(runs[r]), "--steps", str(a.steps)]
+        cmd += ["--batch-size", str(a.batch_size), "--lr", str(a.lr), "--warmup", str(max(1, a.steps // 12))]
+        cmd += ["--refiner-lr-mult", str(a.refiner_lr_mult), "--save-every", "20", "--log-every", "5", "--quiet"]
+        for d in a.data:
+            cmd += ["--data", d]
+        print(f"{r}: training ({' '.join(ROWS[r])})", flush=True)
+        subprocess.run(cmd + ROWS[r], check=True)
+    ev = out / "eval"
+    first, *rest = rows
+    cmd = [sys.executable, "-m", "mono3r.cli", "eval", "--benchmark", "synthetic-heldout", "--quiet"]
+    cmd += ["--checkpoint", str(runs[first] / "model.safetensors"), "--out", str(ev), "--limit", str(a.limit)]
+    for r in rest:
+        cmd += ["--baseline", str(runs[r] / "model.safetensors")]
+    cmd += ["--baseline", "none"]
+    print("scoring every row on the held-out benchmark", flush=True)
+    subprocess.run(cmd, check=True)
+    with open(ev / "summary.csv") as f:
+        table = {row["method"]: row for row in csv.DictReader(f)}
+    lines = [
+        "# Ablation in miniature",
+        "",
+        f"Every row: {a.steps} steps x {a.batch_size} pairs from the same pairwise and monocular checkpoints, "
+        f"lr {a.lr:g} (refiner x{a.refiner_lr_mult:g}); scored on the first {a.limit} sequences of "
+        "`synthetic-heldout`. Regenerate with `python bench/ablation.py` (see its docstring).",
+        "",
+        "| row | " + " | ".join(COLUMNS) + " | train min |",
+        "| --- | " + " | ".join("---" for _ in COLUMNS) + " | --- |",
+    ]
+    for r in rows:
+        vals = table[str(runs[r] / "model.safetensors")]
+        lines.append(
+            f"| {r} | " + " | ".join(f"{float(vals[c]):.3f}" for c in COLUMNS) + f" | {_train_time(runs[r]) / 60:.1f} |"
+        )
+    for name, why in NOT_BUILT.items():
+        lines.append(f"| {name} | " + " | ".join("-" for _ in COLUMNS) + f" | {why} |")
+    Path(a.doc).write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
