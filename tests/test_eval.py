@@ -9,6 +9,7 @@ import warnings
 
 import numpy as np
 import pytest
+import torch
 from conftest import parity_file, tiny_checkpoint_args
 
 from mono3r.data.synthetic import intrinsics, look_at, make_scene, render_view
@@ -287,6 +288,29 @@ def test_runner_on_pose_only_benchmark(tmp_path):
     row = summary["rows"]["dust3r"]
     assert 0 <= row["mAA@30"] <= 1 and np.isnan(row["acc_mean"]) and "Δ" not in summary["rows"]
     assert "nan" in (tmp_path / "out" / "summary.md").read_text()
+
+
+def test_results_belong_to_their_weights_and_limit_runs_average_their_own(tmp_path):
+    from mono3r.checkpoints import load_pairwise
+    from mono3r.eval.benchmarks import write_tnt
+    from mono3r.eval.runner import evaluate
+
+    for k, scene in enumerate(("Barn", "Family")):
+        write_tnt(_views(48, 64, intrinsics(48, 64, 70), seed=k + 2), tmp_path / "tnt", scene)
+    model = load_pairwise(parity_file("dust3r", "models", "tiny_linear.pth"))
+    kw = dict(n_frames=3, size=64, iters=2, progress=False, name="mini")
+    full = evaluate("tnt", tmp_path / "tnt", model, tmp_path / "out", **kw)
+    assert full["rows"]["mini"]["sequences"] == 2
+    barn = tmp_path / "out" / "mini" / "Barn.json"
+    stamp = barn.stat().st_mtime_ns
+    one = evaluate("tnt", tmp_path / "tnt", model, tmp_path / "out", max_sequences=1, **kw)
+    assert one["rows"]["mini"]["sequences"] == 1 and barn.stat().st_mtime_ns == stamp  # reused, not redone
+    first = json.loads(barn.read_text())["metrics"]["mAA@30"]
+    assert one["rows"]["mini"]["mAA@30"] == pytest.approx(first)  # Family's file left out of this summary
+    with torch.no_grad():  # "retrained" under the same name: its old results must not count
+        next(model.downstream_head1.parameters()).add_(0.5)
+    evaluate("tnt", tmp_path / "tnt", model, tmp_path / "out", max_sequences=1, **kw)
+    assert barn.stat().st_mtime_ns != stamp
 
 
 def test_pnp_recovers_ground_truth_poses():

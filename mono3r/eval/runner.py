@@ -210,9 +210,23 @@ def evaluate(
             raise ValueError(f"--methods {c!r}: the classical method available is 'colmap'")
         methods["colmap"] = "colmap"
     reference = next(iter(baselines)) if baselines else off
+    # A result file counts only for the very weights that made it: a method name (e.g. a
+    # shipped model retrained under the same name) with other weights is evaluated afresh.
+    from ..multiview.cache import module_digest
+
+    def digest(net) -> str:
+        if isinstance(net, str):
+            return net
+        if isinstance(net, Mono3R) and net.refiner.is_identity():
+            # an untrained refiner is the identity whatever its (random) other weights
+            return module_digest(net.pairwise) + module_digest(net.monocular) + ":identity-refiner"
+        return module_digest(net)
+
+    digests = {m: digest(net) for m, net in methods.items()}
+    seq_files = [seq.name.replace("/", "__") for seq in sequences]
     for seq in tqdm(sequences, desc=f"eval {benchmark}", disable=not progress, unit="seq"):
         safe = seq.name.replace("/", "__")
-        todo = {m: net for m, net in methods.items() if not (out / _folder(m) / f"{safe}.json").is_file()}
+        todo = {m: net for m, net in methods.items() if not _result_is_current(out, m, safe, digests[m])}
         if not todo:
             continue
         ids = sample_frames(len(seq.frames), n_frames, seed, seq.name)
@@ -233,9 +247,9 @@ def evaluate(
             else:
                 # bars inside each sequence too: per batch of pairs, per alignment iteration
                 r = run_method(net, images, gt, iters, graph, progress=progress, pose=pose)
-            r.update(sequence=seq.name, method=m, frame_ids=ids, units=seq.units)
+            r.update(sequence=seq.name, method=m, frame_ids=ids, units=seq.units, model_digest=digests[m])
             atomic_write(out / _folder(m) / f"{safe}.json", lambda t, r=r: Path(t).write_text(json.dumps(r, indent=2)))
-    summary = summarize(out, list(methods), benchmark, main, reference)
+    summary = summarize(out, list(methods), benchmark, main, reference, sequences=seq_files)
     summary["total_time_s"] = time.perf_counter() - t_start
     return summary
 
@@ -245,13 +259,35 @@ def _folder(method: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_.() " else "_" for ch in method).strip(" .") or "_"
 
 
-def summarize(out, methods: list[str], benchmark: str, main: str | None = None, reference: str | None = None) -> dict:
+def _result_is_current(out: Path, method: str, safe: str, digest: str) -> bool:
+    path = out / _folder(method) / f"{safe}.json"
+    if not path.is_file():
+        return False
+    try:
+        return json.loads(path.read_text()).get("model_digest") == digest
+    except json.JSONDecodeError:
+        return False  # a damaged file is recomputed
+
+
+def summarize(
+    out,
+    methods: list[str],
+    benchmark: str,
+    main: str | None = None,
+    reference: str | None = None,
+    sequences: list[str] | None = None,
+) -> dict:
     """Mean metrics per method from the per-sequence files; writes summary.md and summary.csv
-    (one row per method, ``method`` as named, then the Δ row: ``main`` minus ``reference``)."""
+    (one row per method, ``method`` as named, then the Δ row: ``main`` minus ``reference``).
+    ``sequences``: the file stems of this run's sequences (default: every file in the folder),
+    so a ``--limit`` run is not averaged with files an earlier, longer run left there."""
     out = Path(out)
     rows = {}
     for m in methods:
         files = sorted((out / _folder(m)).glob("*.json"))
+        if sequences is not None:
+            keep = set(sequences)
+            files = [f for f in files if f.stem in keep]
         if not files:
             continue
         per = [json.loads(f.read_text())["metrics"] for f in files]

@@ -38,6 +38,16 @@ def tensor_digest(t: torch.Tensor) -> str:
     return h.hexdigest()
 
 
+def module_digest(model: torch.nn.Module) -> str:
+    """SHA-256 over a module's state (names, shapes, dtypes, bytes): the identity of a model
+    that has no file, or whose file may have been retrained under the same name."""
+    h = hashlib.sha256()
+    for k, v in model.state_dict().items():
+        h.update(f"{k}{tuple(v.shape)}{v.dtype}".encode())
+        h.update(v.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
 def file_identity(path) -> str:
     """Name, size and SHA-256 of the first and last MiB of a checkpoint file (or of every file of a
     checkpoint folder): cheap, and any retrained weights change it."""

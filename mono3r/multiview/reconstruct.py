@@ -164,17 +164,6 @@ def _checkpoint_identity(ckpt) -> str | None:
     return file_identity(ckpt) if Path(ckpt).exists() else str(ckpt)
 
 
-def _module_digest(model: torch.nn.Module) -> str:
-    """SHA-256 over a module's state (names, shapes, bytes): a model passed in has no file."""
-    import hashlib
-
-    h = hashlib.sha256()
-    for k, v in model.state_dict().items():
-        h.update(f"{k}{tuple(v.shape)}{v.dtype}".encode())
-        h.update(v.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
-
-
 def reconstruct(
     inputs,
     checkpoint=None,
@@ -254,7 +243,9 @@ def reconstruct(
         dtype = None
     else:
         half = None  # autocast_context in run_pairs handles dtype for a model given in float32
-        model_id = _module_digest(model) if cache is not None else None
+        from .cache import module_digest
+
+        model_id = module_digest(model) if cache is not None else None
         net = model.pairwise if isinstance(model, Mono3R) else model
         size = size or max(net.cfg.img_size)
         check_size(net)
