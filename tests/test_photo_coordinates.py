@@ -82,7 +82,9 @@ def test_exported_cameras_project_points_into_the_original_photos(tmp_path, caps
         uv = xyz @ np.array(cam["K"]).T
         uv = uv[:, :2] / uv[:, 2:]
         expect = scene.to_photo_pixels(k, np.stack([c + 0.5, r + 0.5], 1))
-        worst = max(worst, float(np.abs(uv - expect).max()))
+        # float32 world points: their rounding shows as f |X_world| eps / |z| pixels (large near the camera plane)
+        rounding = 1e-6 * np.array(cam["K"])[0, 0] * np.linalg.norm(world, axis=1) / np.abs(xyz[:, 2])
+        worst = max(worst, float((np.abs(uv - expect).max(1) - rounding).max()))
         # depth on the photo grid: the crop holds the network's depth, outside is 0
         d = np.asarray(PIL.Image.open(out / "depth" / f"v{k}_depth.png"))
         assert d.shape == (150, 200 - 10 * k)

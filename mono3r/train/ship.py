@@ -51,7 +51,9 @@ def _segments(log: list[dict]) -> list[float]:
     return [*total, prev]
 
 
-def ship(pairwise_run, monocular_run, mono3r_run, dust3r_run=None, out=WEIGHTS_DIR, data: str = "") -> dict:
+def ship(
+    pairwise_run, monocular_run, mono3r_run, dust3r_run=None, out=WEIGHTS_DIR, data: str = "", hardware: str = ""
+) -> dict:
     from ..checkpoints.dust3r import load_pairwise
     from ..checkpoints.mono3r import save_mono3r
     from ..models import Mono3R
@@ -61,7 +63,7 @@ def ship(pairwise_run, monocular_run, mono3r_run, dust3r_run=None, out=WEIGHTS_D
     recipe = {
         "name": "mono3r-mini",
         "trained_on": data or "mono3r.data.synthetic scenes, seeds in the train split only",
-        "hardware": f"{platform.machine()} CPU, {torch.get_num_threads()} threads, float32",
+        "hardware": hardware or f"{platform.machine()} CPU, {torch.get_num_threads()} threads",
         "stages": {k: run_summary(Path(v)) for k, v in runs.items()},
     }
     model = Mono3R.load(Path(mono3r_run) / "model.safetensors")
@@ -94,9 +96,10 @@ def main(argv=None) -> int:
     p.add_argument("--mono3r-run", required=True)
     p.add_argument("--dust3r-run")
     p.add_argument("--data", default="", help="one line describing the training data")
+    p.add_argument("--hardware", default="", help="one line describing where and in what precision it trained")
     p.add_argument("--out", default=str(WEIGHTS_DIR))
     a = p.parse_args(argv)
-    res = ship(a.pairwise_run, a.monocular_run, a.mono3r_run, a.dust3r_run, a.out, a.data)
+    res = ship(a.pairwise_run, a.monocular_run, a.mono3r_run, a.dust3r_run, a.out, a.data, a.hardware)
     for name in res:
         f = Path(a.out) / f"{name}.safetensors"
         print(f"{f}: {f.stat().st_size / 1e6:.1f} MB")
