@@ -26,9 +26,11 @@ Solver. Instead of hundreds of Adam steps over all unknowns, each block has a cl
 With ``robust`` (default), the non-squared distance of DUSt3R's objective is handled by
 iteratively re-weighted least squares (weights ``w / max(r, eps)``).
 
-Layout. The pair points are regrouped per view, coordinates first (``(S, 4, N)``: x, y, z, 1
-for the ``S`` pair slots a view appears in), so the per-pixel work is contiguous passes and
+Layout. The pair points are regrouped per view, coordinates first (``(S, 3, N)``: x, y, z
+for the ``S`` pair slots a view appears in, float32; weights and IRLS weights float16: 16 bytes
+per slot and pixel, as many as the predictions), so the per-pixel work is contiguous passes and
 the sums over pixels (Umeyama's moments, the weighted means of step 2) are matrix products.
+``stride`` k runs the iterations on every k-th pixel and then fits every pixel once.
 
 Initialisation: from the most confident pair (score: product of mean confidences), views are
 attached in maximum-spanning-tree (Prim) order; each new view is placed by *every* pair that
