@@ -5,7 +5,8 @@ the monocular branch), then pairs are decoded in batches. Works with a plain
 
 Phases: (1) pairwise encoder over all images, (2) monocular branch over all images,
 (3) decoder + heads (+ refiner) over all pairs. Only what global alignment needs is kept per
-pair: both pointmaps and confidences, float32.
+pair: both pointmaps and confidences, float32 (or float16: ``pair_dtype``), in memory or in a
+resumable on-disk cache (:mod:`mono3r.multiview.cache`).
 """
 
 from __future__ import annotations
