@@ -462,6 +462,7 @@ def global_align(
         c = X.mean((0, 2))
         xc = X - c[:, None]
         xa = torch.cat([xc, ones[:, None], xc.square().sum(1, keepdim=True)], 1)
+        del xc
         moments = torch.zeros(n_edges, 4, 5, dtype=dt, device=dev)
         for v, sl in enumerate(slots):
             k = len(sl.edge)
@@ -498,6 +499,9 @@ def global_align(
         history.append({"iter": it, "loss": loss, "time": time.perf_counter() - t_start})
         if it == iters:
             break
+        # Steps 2 and 3 need neither the world points nor their centred copy (the points are
+        # remade from the new cameras below): free them before the targets are allocated.
+        del X, xa
         # 2. per-view targets: weighted means of the pair predictions in world units,
         # Y_v = sum_slots w T_e^-1(p) / sum_slots w, matrix products per view.
         Rinv = Re.transpose(1, 2) / scales[:, None, None]
