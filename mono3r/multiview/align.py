@@ -174,22 +174,20 @@ def _view_slots(pairs: PairPredictions, n_views: int, min_conf: float, centre: t
     return slots
 
 
-def _slot_residuals(sl: _ViewSlots, G: torch.Tensor, xa: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
-    """``(S, N)`` distances ``|p - (s R x + t)| / s`` (world units) of one view's slots, from the
-    pair Sim(3)s ``G (E, 3, 4) = [s R | t]`` and the view's centred world points ``xa (>=4, N)``
-    (rows x, y, z, 1)."""
-    k, n = len(sl.edge), sl.pts.shape[-1]
-    q = (G[sl.edge].view(3 * k, 4) @ xa[:4]).view(k, 3, n)
-    torch.sub(sl.pts, q, out=q)
+def _slot_residuals(
+    edge: torch.Tensor, pts: torch.Tensor, G: torch.Tensor, xa: torch.Tensor, scales: torch.Tensor
+) -> torch.Tensor:
+    """``(S, N)`` distances ``|p - (s R x + t)| / s`` (world units) of one view's slots ``edge (S,)``
+    with pair points ``pts (S, 3, N)``, from the pair Sim(3)s ``G (E, 3, 4) = [s R | t]`` and the
+    view's centred world points ``xa (>=4, N)`` (rows x, y, z, 1)."""
+    k, n = len(edge), pts.shape[-1]
+    q = (G[edge].view(3 * k, 4) @ xa[:4]).view(k, 3, n)
+    torch.sub(pts, q, out=q)
     # The norm over the (strided) coordinate rows as three contiguous passes: ~50x faster than
     # vector_norm(dim=1) here.
     r = q[:, 0].square()
     r.addcmul_(q[:, 1], q[:, 1]).addcmul_(q[:, 2], q[:, 2]).sqrt_()
-    return r.div_(scales[sl.edge][:, None])
-
-
-def _weighted_sum(sl: _ViewSlots, r: torch.Tensor) -> float:
-    return float(torch.dot(sl.weight.float().flatten(), r.flatten()))
+    return r.div_(scales[edge][:, None])
 
 
 def _edge_sims(moments: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -432,8 +430,7 @@ def global_align(
     basis = torch.stack([a, b, ones], dim=1)  # camera ray * focal, up to the focal: (V, 3, N)
 
     def world(depth, focal, R, t):
-        scale = torch.stack([1 / focal, 1 / focal, torch.ones_like(focal)], 1)[:, :, None]
-        return torch.baddbmm(t[:, :, None], R, basis * (depth[:, None] * scale))
+        return _world_points(depth, focal, R, t, basis)
 
     centre = (pairs.pts1.mean((1, 2), dtype=f32) + pairs.pts2.mean((1, 2), dtype=f32)) / 2
     slots = _view_slots(pairs, n_views, min_conf, centre)
@@ -482,17 +479,22 @@ def global_align(
         # times eps (in [0, w]) so they fit float16. The first pass takes its own loss: one more
         # sweep over the residuals, once.
         if robust and prev_loss is None:
-            prev_loss = sum(_weighted_sum(sl, _slot_residuals(sl, G, xa[v], scales)) for v, sl in enumerate(slots))
+            prev_loss = 0.0
+            for v, sl in enumerate(slots):
+                r = _slot_residuals(sl.edge, sl.pts, G, xa[v], scales)
+                prev_loss += float(torch.dot(sl.weight.float().flatten(), r.flatten()))
+                del r
             prev_loss /= max(total_weight, 1e-12)
         eps = 1e-2 * prev_loss + 1e-12 if robust else None
         loss_sum = 0.0
         for v, sl in enumerate(slots):
-            r = _slot_residuals(sl, G, xa[v], scales)
-            loss_sum += _weighted_sum(sl, r)
+            r = _slot_residuals(sl.edge, sl.pts, G, xa[v], scales)
+            wf = sl.weight.float()
+            loss_sum += float(torch.dot(wf.flatten(), r.flatten()))
             if robust and it < iters:
-                r.clamp_min_(eps).reciprocal_().mul_(sl.weight.float()).mul_(eps)
+                r.clamp_min_(eps).reciprocal_().mul_(wf).mul_(eps)
                 sl.irls.copy_(r)
-            del r
+            del r, wf
         irls_eps = eps
         loss = loss_sum / max(total_weight, 1e-12)
         prev_loss = loss
@@ -504,8 +506,7 @@ def global_align(
         del X, xa
         # 2. per-view targets: weighted means of the pair predictions in world units,
         # Y_v = sum_slots w T_e^-1(p) / sum_slots w, matrix products per view.
-        Rinv = Re.transpose(1, 2) / scales[:, None, None]
-        Cr = Rinv  # (E, 3, 3)
+        Rinv = Re.transpose(1, 2) / scales[:, None, None]  # (E, 3, 3)
         Ct = -rotate(te[:, None], Rinv)[:, 0]  # (E, 3)
         Y = torch.empty(n_views, 3, n, dtype=dt, device=dev)
         W = torch.empty(n_views, n, dtype=dt, device=dev)
@@ -513,7 +514,7 @@ def global_align(
             k = len(sl.edge)
             wv = slot_weights(sl)
             weighted = sl.pts * wv[:, None]
-            acc = Cr[sl.edge].permute(1, 0, 2).reshape(3, 3 * k) @ weighted.view(3 * k, n)
+            acc = Rinv[sl.edge].permute(1, 0, 2).reshape(3, 3 * k) @ weighted.view(3 * k, n)
             acc.addmm_(Ct[sl.edge].T, wv)
             del weighted
             W[v] = wv.sum(0)
@@ -553,7 +554,7 @@ def global_align(
     bar.close()
     if stride > 1:
         del slots
-        R, t, focal, depth = _full_resolution(
+        R, t, focal, depth, X = _full_resolution(
             full,
             n_views,
             centre,
@@ -570,7 +571,6 @@ def global_align(
             focal_range=focal_range,
         )
         h, w = full_h, full_w
-        X = _world_points(depth, focal, R, t, pp, h, w)
         history.append({"iter": "full resolution", "loss": float("nan"), "time": time.perf_counter() - t_start})
 
     K = torch.zeros(n_views, 3, 3, dtype=dt)
@@ -594,11 +594,11 @@ def global_align(
 FULL_RESOLUTION_STEPS = 3
 
 
-def _world_points(depth, focal, R, t, pp, h, w, stride: int = 1) -> torch.Tensor:
-    """``(V, 3, N)`` world points of ``depth (V, N)`` on the (strided) pixel grid."""
-    a, b = (x.reshape(len(depth), -1) for x in _pixel_offsets(h, w, pp, depth.dtype, depth.device, stride))
-    cam = torch.stack([a / focal[:, None], b / focal[:, None], torch.ones_like(a)], 1) * depth[:, None]
-    return torch.baddbmm(t[:, :, None], R, cam)
+def _world_points(depth, focal, R, t, basis) -> torch.Tensor:
+    """``(V, 3, N)`` world points ``R (d K^-1 [p; 1]) + t`` of ``depth (V, N)``, from
+    ``basis (V, 3, N)`` = the pixels' offsets from the principal point ``(a, b, 1)``."""
+    scale = torch.stack([1 / focal, 1 / focal, torch.ones_like(focal)], 1)[:, :, None]
+    return torch.baddbmm(t[:, :, None], R, basis * (depth[:, None] * scale))
 
 
 def _full_resolution(
@@ -616,13 +616,13 @@ def _full_resolution(
     fit_pose: bool,
     fit_focal: bool,
     focal_range: tuple[float, float],
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """After iterations on a strided grid: every pixel's target from the last pair Sim(3)s
     (``sims``: world centred on ``c`` -> pair frame centred on ``centre``), read straight from
     the predictions one slot at a time (no per-view copy), then depth for every pixel and
     :data:`FULL_RESOLUTION_STEPS` camera steps on all of them. With ``eps`` (robust), the targets
     are made twice: with the confidence weights, then with IRLS weights from the residuals of
-    the first pass's points. Returns ``(R, t, focal, depth (V, N))``."""
+    the first pass's points. Returns ``(R, t, focal, depth (V, N), world points (V, 3, N))``."""
     R, t, focal = cameras
     h, w = pairs.pts1.shape[1:3]
     n, dt = h * w, torch.float32
@@ -635,6 +635,7 @@ def _full_resolution(
         halves[i].append((e, 0))
         halves[j].append((e, 1))
     a, b = (x.reshape(n_views, n) for x in _pixel_offsets(h, w, pp, dt, R.device))
+    basis = torch.stack([a, b, torch.ones_like(a)], 1)
 
     def targets(X: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         Y = torch.empty(n_views, 3, n, dtype=dt)
@@ -647,7 +648,7 @@ def _full_resolution(
                 pts = (pairs.pts1 if half == 0 else pairs.pts2)[e].reshape(n, 3).T.float() - centre[e][:, None]
                 wv = _confidence_weight((pairs.conf1 if half == 0 else pairs.conf2)[e].reshape(n), min_conf)
                 if xa is not None:
-                    r = (pts - G[e] @ xa).norm(dim=0) / scales[e]
+                    r = _slot_residuals(torch.tensor([e]), pts[None], G, xa, scales)[0]
                     wv = wv / r.clamp_min(eps)
                 acc.addmm_(Rinv[e], pts * wv).addcmul_(Ct[e][:, None], wv[None])
                 wsum += wv
@@ -674,9 +675,9 @@ def _full_resolution(
     Y, Wt = targets(None)
     if eps is not None:
         fit(Y, Wt, 0)  # depth at the grid's cameras, for the residuals of the IRLS weights
-        Y, Wt = targets(_world_points(depth, focal, R, t, pp, h, w))
+        Y, Wt = targets(_world_points(depth, focal, R, t, basis))
     fit(Y, Wt, FULL_RESOLUTION_STEPS)
-    return R, t, focal, depth
+    return R, t, focal, depth, _world_points(depth, focal, R, t, basis)
 
 
 def _max_confidence(pairs: PairPredictions, n_views: int) -> torch.Tensor:

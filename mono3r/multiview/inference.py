@@ -165,14 +165,15 @@ def run_pairs(
         per_image = ImageCache(images.to(device), encoding, mono)
     t0 = time.perf_counter()
     e = len(pairs)
+    edges = torch.tensor(pairs, dtype=torch.long).reshape(-1, 2)
     if cache is not None:
         files = cache.open_pairs(pairs, h, w, store)
         done = files.pop("done")
-        out = PairPredictions(edges=torch.tensor(pairs, dtype=torch.long).reshape(-1, 2), **files)
+        out = PairPredictions(edges=edges, **files)
     else:
         done = None
         out = PairPredictions(
-            edges=torch.tensor(pairs, dtype=torch.long),
+            edges=edges,
             pts1=torch.empty(e, h, w, 3, dtype=store),
             pts2=torch.empty(e, h, w, 3, dtype=store),
             conf1=torch.empty(e, h, w, dtype=store),

@@ -217,11 +217,11 @@ def reconstruct(
                 f"the checkpoint was trained at {trained} px; --size {size} is larger (use --size {trained})"
             )
 
+    model_given = model is not None  # else loaded here from checkpoint (and mono)
     if model is None:
         if checkpoint is None:
             checkpoint = DEFAULT_MODEL
         checkpoint, mono = resolve_hub(checkpoint), resolve_hub(mono)
-        model_id = [_checkpoint_identity(checkpoint), _checkpoint_identity(mono)]
         if size is None:
             size = trained_size(checkpoint)
         # Our own copy, loaded one branch at a time (see StagedModel). Half precision casts the
@@ -243,9 +243,6 @@ def reconstruct(
         dtype = None
     else:
         half = None  # autocast_context in run_pairs handles dtype for a model given in float32
-        from .cache import module_digest
-
-        model_id = module_digest(model) if cache is not None else None
         net = model.pairwise if isinstance(model, Mono3R) else model
         size = size or max(net.cfg.img_size)
         check_size(net)
@@ -288,8 +285,12 @@ def reconstruct(
     if cache is not None:
         if world > 1:
             raise ValueError("--cache is for one process; under torchrun leave it out")
-        from .cache import InferenceCache, tensor_digest
+        from .cache import InferenceCache, module_digest, tensor_digest
 
+        if model_given:
+            model_id = module_digest(model)
+        else:
+            model_id = [_checkpoint_identity(checkpoint), _checkpoint_identity(mono)]
         fingerprint = {
             "images": tensor_digest(images),
             "names": [v.name for v in views],
