@@ -329,6 +329,15 @@ def _positive_float(text: str) -> float:
     return v
 
 
+def _stride(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        return _int_at_least(1)(text)
+    except argparse.ArgumentTypeError as e:
+        raise argparse.ArgumentTypeError(f"{e}: expected 'auto' or an integer >= 1") from None
+
+
 def _device(text: str) -> str:
     """``cpu``, ``cuda``, ``cuda:N`` or ``mps``, checked against what this torch build can use."""
     import torch
@@ -396,9 +405,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rec.add_argument(
         "--align-stride",
-        type=_int_at_least(1),
-        default=1,
-        help="global alignment iterates on every K-th pixel, then fits all (K=2: ~4x less memory and time)",
+        type=_stride,
+        default="auto",
+        help="global alignment iterates on every K-th pixel, then fits all (K=2: ~4x less memory and time); "
+        "auto (default): 1 up to about 40 images of 224 x 224, else 2",
     )
     rec.add_argument(
         "--cache",

@@ -316,4 +316,3 @@ class DatasetMix(torch.utils.data.Dataset):
     def __getitem__(self, idx: int):
         i = int(np.searchsorted(self.offsets, idx, side="right")) - 1
         return self.datasets[i][idx - int(self.offsets[i])]
-

@@ -4,8 +4,9 @@
 ``R`` a proper rotation (reflections are corrected, ``det R = +1``). It is split in
 two steps, :func:`weighted_moments` and :func:`sim3_from_moments`, so that callers holding
 the moments in another form (global alignment sums them with matrix products) share the
-solve. The rotation is ``roma.special_procrustes`` (its SVD backward is regularised for
-repeated singular values, so planar and collinear sets give finite gradients). Degenerate
+solve. Where gradients flow, the rotation is ``roma.special_procrustes`` (its SVD backward is
+regularised for repeated singular values, so planar and collinear sets give finite gradients);
+elsewhere the same SVD solution, :func:`~mono3r.geometry.rotation.nearest_rotation`. Degenerate
 inputs get a defined result instead of NaN:
 - total weight ``<= eps`` (e.g. all-zero weights): the identity ``s = 1, R = I, t = 0``;
 - weighted spread of ``x`` ``<= eps`` (all weighted points coincide): ``s = 1, R = I``,
@@ -21,6 +22,7 @@ from typing import NamedTuple
 import torch
 
 from .pointmaps import rotate
+from .rotation import nearest_rotation
 
 
 class Sim3(NamedTuple):
@@ -79,9 +81,13 @@ def sim3_from_moments(m: Moments, with_scale: bool = True, eps: float = 1e-12) -
     # A well-posed matrix on degenerate rows (their result is overwritten below).
     # SVD rather than roma's default (Horn) for 3x3: 2x faster at the batch sizes used here
     # (10 to 90 matrices: 0.25 vs 0.49 ms, 0.42 vs 0.72 ms), equal to 1e-6.
-    import roma  # imported here: it costs ~3 s at every command start
+    cov = torch.where(degenerate[:, None, None], eye, m.cov)
+    if torch.is_grad_enabled() and cov.requires_grad:
+        import roma  # imported here: it costs ~3 s at every command start
 
-    R = roma.special_procrustes(torch.where(degenerate[:, None, None], eye, m.cov), method="svd")
+        R = roma.special_procrustes(cov, method="svd")
+    else:  # the same SVD solution, without roma's import (global alignment, inference)
+        R = nearest_rotation(cov)
     R = torch.where(degenerate[:, None, None], eye, R)
     if with_scale:
         s = (R * m.cov).sum((1, 2)) / m.var_x.clamp_min(eps)

@@ -48,7 +48,7 @@ class Scene:
     def photo_crop(self, k: int) -> list[float]:
         """``[x0, y0, x1, y1]``: the part of photo ``k`` the model saw, in the photo's pixels."""
         h, w = self.hw
-        (x0, y0), (x1, y1) = (self.to_photo_pixels(k, np.array([[0.0, 0.0], [w, h]])))
+        (x0, y0), (x1, y1) = self.to_photo_pixels(k, np.array([[0.0, 0.0], [w, h]]))
         return [float(x0), float(y0), float(x1), float(y1)]
 
     def to_photo_pixels(self, k: int, uv: np.ndarray) -> np.ndarray:

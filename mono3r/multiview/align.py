@@ -23,6 +23,10 @@ Solver. Instead of hundreds of Adam steps over all unknowns, each block has a cl
    and the camera centres at 0.049 % on ``ga_case_10v_224``, in 3.6 s, against 0.0075 % and
    0.029 % in 2.8 s here;
 4. the world is rescaled so the pair scales have geometric mean 1 (a pure gauge choice).
+Between 1 and 2, a pose-graph step (:func:`_pose_graph_step`) moves every view and pair by a
+small Sim(3) at once, solved from the moments of step 1: blocks 1-3 alone straighten a bent
+chain of views by about one pair per iteration, so long sequences would need hundreds.
+Iterations stop when the loss stops changing (``tol``).
 With ``robust`` (default), the non-squared distance of DUSt3R's objective is handled by
 iteratively re-weighted least squares (weights ``w / max(r, eps)``).
 
@@ -47,6 +51,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..geometry.pointmaps import rotate
+from ..geometry.rotation import rotvec_to_matrix, skew
 from ..geometry.sim3 import Moments, sim3_from_moments, umeyama
 from ..models.memory import activations_in_heap
 
@@ -135,7 +140,8 @@ def _max_spanning_tree(n: int, score: dict[tuple[int, int], float]) -> list[tupl
 class _ViewSlots:
     """One view's share of the pair predictions: the ``S`` slots (edge, half) it appears in.
 
-    ``edge (S,)``; ``pts (S, 3, N)`` float32 rows x, y, z (pair frame, minus the edge's centre);
+    ``edge (S,)``, ``half (S,)`` (0: the view is the edge's view 1); ``pts (S, 3, N)`` float32
+    rows x, y, z (pair frame, minus the edge's centre);
     ``weight (S, N)`` float16 log-confidence (0 below ``min_conf``); ``irls (S, N)`` float16, the
     IRLS weight times the last pass's eps, ``weight * eps / max(r, eps)``, which lies in
     ``[0, weight]`` and so fits float16 whatever eps is. 16 bytes per slot and pixel in all, as
@@ -144,6 +150,7 @@ class _ViewSlots:
     """
 
     edge: torch.Tensor
+    half: torch.Tensor
     pts: torch.Tensor
     weight: torch.Tensor
     irls: torch.Tensor
@@ -170,7 +177,8 @@ def _view_slots(pairs: PairPredictions, n_views: int, min_conf: float, centre: t
             torch.sub(src.T.float(), centre[e][:, None], out=pts[k])
             conf = (pairs.conf1 if half == 0 else pairs.conf2)[e].reshape(n)
             weight[k] = _confidence_weight(conf, min_conf)
-        slots.append(_ViewSlots(edge, pts, weight, weight.clone()))
+        half = torch.tensor([h for _, h in halves], dtype=torch.long)
+        slots.append(_ViewSlots(edge, half, pts, weight, weight.clone()))
     return slots
 
 
@@ -201,6 +209,82 @@ def _edge_sims(moments: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch
     var_x = m[:, 3, 4] / wsum - mx.square().sum(1)
     sim = sim3_from_moments(Moments(m[:, 3, 3], mx, my, cov, var_x))
     return sim.s.float(), sim.R.float(), sim.t.float()
+
+
+def _pose_graph_step(
+    slot_moments: torch.Tensor, slot_yy: torch.Tensor, edges: torch.Tensor, sims, n_views: int, fixed: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One Gauss-Newton step over rigid-plus-scale motions of every view and every pair at once.
+
+    The block iterations move each view toward the mean of its pairs, so a bend along a long
+    chain of views straightens by about one pair per iteration. Here every view ``v`` and every
+    pair ``e`` get a small Sim(3) ``xi = (omega, tau, sigma)`` acting on centred world points
+    as ``y -> y + omega x y + tau + sigma y``; each slot (pair ``e``, view ``v``) costs
+    ``sum_p w |y_p - q_p + A(y_p) (xi_v - xi_e)|^2`` with ``q_p`` the pair's point in the world
+    and ``A(y) = [-[y]x, I, y]``. That cost is a 7x7 quadratic whose coefficients are moments the
+    pair fit already has; the pairs are eliminated in closed form and the ``7V`` system solved
+    with view ``fixed`` held (the gauge).
+
+    ``slot_moments (E, 2, 4, 5)``: per pair and half, ``[sum w p y^T, sum w p, sum w p |y|^2]``
+    over ``[sum w y^T, sum w, sum w |y|^2]`` (``p`` the pair's centred points, ``y`` the centred
+    world points); ``slot_yy (E, 2, 3, 3)``: ``sum w y y^T``; ``sims``: the pairs' ``(s, R, t)``
+    with ``p ~ s R y + t``. Returns ``xi`` of the views ``(V, 7)`` and of the pairs ``(E, 7)``.
+    """
+    m = slot_moments.double()
+    yy = slot_yy.double()
+    s, R, t = (x.double()[:, None] for x in sims)  # (E, 1, ...): broadcast over the halves
+    wsum = m[..., 3, 3]
+    my = m[..., 3, :3]  # sum w y
+    P = m[..., :3, :3]  # sum w p y^T
+    pw = m[..., :3, 3]  # sum w p
+    ss = m[..., 3, 4]  # sum w |y|^2
+    # q = R^T (p - t) / s: sum w q and N = sum w y q^T
+    Rt = R.transpose(-1, -2)
+    q_sum = (Rt @ (pw - t * wsum[..., None])[..., None])[..., 0] / s[..., None]
+    N = (P.transpose(-1, -2) - my[..., :, None] * t[..., None, :]) @ R / s[..., None, None]
+    cross = torch.stack([N[..., 1, 2] - N[..., 2, 1], N[..., 2, 0] - N[..., 0, 2], N[..., 0, 1] - N[..., 1, 0]], -1)
+    eye = torch.eye(3, dtype=m.dtype)
+    H = torch.zeros(*m.shape[:2], 7, 7, dtype=m.dtype)
+    H[..., :3, :3] = ss[..., None, None] * eye - yy
+    H[..., :3, 3:6] = skew(my)
+    H[..., 3:6, :3] = -skew(my)
+    H[..., 3:6, 3:6] = wsum[..., None, None] * eye
+    H[..., 3:6, 6] = my
+    H[..., 6, 3:6] = my
+    H[..., 6, 6] = ss
+    g = torch.cat([-cross, my - q_sum, (ss - N.diagonal(dim1=-2, dim2=-1).sum(-1))[..., None]], -1)
+    # Eliminate each pair's xi_e: He xi_e = H1 xi_i + H2 xi_j + g1 + g2.
+    He = H.sum(1)
+    He = He + 1e-9 * He.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] * torch.eye(7, dtype=m.dtype)
+    He_inv = torch.linalg.inv(He)
+    gsum = g.sum(1)
+    Hg = torch.zeros(7 * n_views, 7 * n_views, dtype=m.dtype)
+    gg = torch.zeros(7 * n_views, dtype=m.dtype)
+    idx = edges.long()
+    for a in range(2):
+        rows = (7 * idx[:, a, None] + torch.arange(7)).reshape(-1)
+        # g_red_a = g_a - H_a He^-1 (g1 + g2)
+        gg.index_add_(0, rows, (g[:, a] - (H[:, a] @ He_inv @ gsum[..., None])[..., 0]).reshape(-1))
+        for b in range(2):
+            blk = -H[:, a] @ He_inv @ H[:, b]
+            if a == b:
+                blk = blk + H[:, a]
+            r = 7 * idx[:, a, None, None] + torch.arange(7)[None, :, None]
+            cidx = 7 * idx[:, b, None, None] + torch.arange(7)[None, None, :]
+            Hg.index_put_(
+                (r.expand(-1, 7, 7).reshape(-1), cidx.expand(-1, 7, 7).reshape(-1)), blk.reshape(-1), accumulate=True
+            )
+    keep = torch.ones(7 * n_views, dtype=torch.bool)
+    keep[7 * fixed : 7 * fixed + 7] = False
+    Hk = Hg[keep][:, keep]
+    Hk = Hk + 1e-9 * Hk.diagonal().mean() * torch.eye(len(Hk), dtype=m.dtype)
+    xi = torch.zeros(7 * n_views, dtype=m.dtype)
+    xi[keep] = torch.linalg.solve(Hk, -gg[keep])
+    xi_v = xi.view(n_views, 7)
+    xi_e = (He_inv @ (H[:, 0] @ xi_v[idx[:, 0], :, None] + H[:, 1] @ xi_v[idx[:, 1], :, None] + gsum[..., None]))[
+        ..., 0
+    ]
+    return xi_v.float(), xi_e.float()
 
 
 def _fit_cameras(
@@ -282,9 +366,7 @@ def _fit_cameras(
             sol, info = torch.linalg.solve_ex(H + lam[:, None, None] * diag, grad)
             # a singular system (a view without weight) takes no step
             step[:, cols] = -torch.where((info == 0)[:, None] & sol.isfinite(), sol, torch.zeros_like(sol))
-            import roma  # imported here: it costs ~3 s at every command start
-
-            R_new = R @ roma.rotvec_to_rotmat(step[:, :3])
+            R_new = R @ rotvec_to_matrix(step[:, :3])
             t_new = t + rotate(step[:, None, 3:6], R)[:, 0]
             g_new = (g + step[:, 6]).clamp(1 / focal_range[1], 1 / focal_range[0])
             trial = evaluate(R_new, t_new, g_new)
@@ -300,6 +382,21 @@ def _fit_cameras(
         Z, q, s, nrm, depth, ray, r, cost = trial if bool(better.all()) else evaluate(R, t, g)
     return R, t, 1.0 / g, depth
 
+
+# ``stride="auto"``: every pixel up to this many pixels over all views (about 40 views of
+# 224 x 224, 10 of 512 x 384), every other pixel of every other row above. At 100 views
+# (bench/large.py) stride 2 takes half the time and a third of the memory of stride 1, both well
+# inside the accuracy the pairs allow.
+AUTO_STRIDE_PIXELS = 1 << 21
+
+
+def auto_stride(n_views: int, h: int, w: int) -> int:
+    """The stride ``global_align(stride="auto")`` uses for ``n_views`` images of ``h x w``."""
+    return 1 if n_views * h * w <= AUTO_STRIDE_PIXELS else 2
+
+
+# The initial placements fit each pair on every INIT_SUBSAMPLE-th pixel.
+INIT_SUBSAMPLE = 4
 
 # Pixels (views x pixels per view) whose cameras are fitted together: about 160 MB of temporaries.
 CAMERA_FIT_PIXELS = 200_000
@@ -317,7 +414,9 @@ def global_align(
     robust: bool = True,
     camera_steps: int = 1,
     progress: bool = False,
-    stride: int = 1,
+    stride: int | str = "auto",
+    pose_graph: bool = True,
+    tol: float = 1e-5,
 ) -> AlignResult:
     """Align ``pairs`` into one world. ``known_focals (V,)`` px and ``known_cam2world (V, 4, 4)``
     are kept fixed; ``principal_points (V, 2)`` px (default: the image centre).
@@ -325,12 +424,22 @@ def global_align(
     ``stride`` k > 1 runs the iterations on every k-th pixel of every k-th row (about k^2 less
     memory and time); then every pixel gets its target and depth at full resolution, and the
     cameras take :data:`FULL_RESOLUTION_STEPS` more steps on all pixels
-    (:func:`_full_resolution`). Exact pairs give the exact answer at any stride."""
+    (:func:`_full_resolution`). Exact pairs give the exact answer at any stride. ``"auto"``:
+    :func:`auto_stride` (1 for up to :data:`AUTO_STRIDE_PIXELS` pixels in all, else 2).
+
+    ``iters`` is the most iterations; they stop once one changes the loss by less than ``tol``
+    of it. ``pose_graph`` (on unless the poses are known) adds, per iteration, one Gauss-Newton
+    step over a rigid-plus-scale motion of every view and pair at once
+    (:func:`_pose_graph_step`): without it, long chains of views converge slowly (100 views:
+    0.047 deg mean relative rotation error after 14 iterations, against 0.011 with it)."""
     t_start = time.perf_counter()
+    pose_graph = pose_graph and known_cam2world is None
     n_views = n_views or pairs.num_views
     edges = pairs.edges.long()
+    if stride == "auto":
+        stride = auto_stride(n_views, *pairs.pts1.shape[1:3])
     if not (isinstance(stride, int) and stride >= 1):
-        raise ValueError(f"stride={stride!r}: expected an integer >= 1")
+        raise ValueError(f"stride={stride!r}: expected an integer >= 1 or 'auto'")
     full = pairs
     full_h, full_w = pairs.pts1.shape[1:3]
     if stride > 1:
@@ -385,7 +494,9 @@ def global_align(
             if new not in (i, j) or ((i if j == new else j) not in known):
                 continue
             old_half, old = (0, i) if j == new else (1, j)
-            sim = umeyama(points(e, old_half), X[old], weight(e, old_half))
+            # every INIT_SUBSAMPLE-th pixel is plenty for a starting placement
+            sub = slice(None, None, INIT_SUBSAMPLE)
+            sim = umeyama(points(e, old_half)[sub], X[old][sub], weight(e, old_half)[sub])
             candidates.append(sim.apply(points(e, 1 - old_half)))
             cand_w.append(weight(e, 1 - old_half))
         if len(candidates) > 2:
@@ -422,15 +533,20 @@ def global_align(
         to_known = umeyama(t, known_cam2world[:, :3, 3].to(dt))
         X = to_known.apply(X[None].expand(1, -1, -1, -1).reshape(1, -1, 3)).reshape(X.shape)
         R, t = known_cam2world[:, :3, :3].to(dt), known_cam2world[:, :3, 3].to(dt)
-    depth = rotate(X - t[:, None], R.transpose(1, 2))[..., 2]
+    depth = rotate(X - t[:, None], R.transpose(1, 2))[..., 2].contiguous()
     del X, pts_cam, wcam
 
     # ---- block-coordinate iterations, coordinates-first (V, 3, N) from here on ------------
-    ones = torch.ones(n_views, n, dtype=dt, device=dev)
-    basis = torch.stack([a, b, ones], dim=1)  # camera ray * focal, up to the focal: (V, 3, N)
+    ones = torch.ones(1, n, dtype=dt, device=dev)
 
     def world(depth, focal, R, t):
-        return _world_points(depth, focal, R, t, basis)
+        return _world_points(depth, focal, R, t, a, b)
+
+    def augmented(v: int) -> torch.Tensor:
+        """``(5, N)`` rows x, y, z, 1, |x|^2 of view ``v``'s world points centred on ``c``: made
+        per view when needed (kept for all views, they would be 20 bytes per view and pixel)."""
+        xc = X[v] - c[:, None]
+        return torch.cat([xc, ones, xc.square().sum(0, keepdim=True)])
 
     centre = (pairs.pts1.mean((1, 2), dtype=f32) + pairs.pts2.mean((1, 2), dtype=f32)) / 2
     slots = _view_slots(pairs, n_views, min_conf, centre)
@@ -457,20 +573,22 @@ def global_align(
         # 1. pair Sim(3)s, world -> pair frame (closed form, every pair at once): weighted sums
         # as matrix products over pixels, world shifted by its centroid for float32 accuracy.
         c = X.mean((0, 2))
-        xc = X - c[:, None]
-        xa = torch.cat([xc, ones[:, None], xc.square().sum(1, keepdim=True)], 1)
-        del xc
-        moments = torch.zeros(n_edges, 4, 5, dtype=dt, device=dev)
+        slot_moments = torch.zeros(n_edges, 2, 4, 5, dtype=dt, device=dev)
+        slot_yy = torch.zeros(n_edges, 2, 3, 3, dtype=dt, device=dev)
         for v, sl in enumerate(slots):
             k = len(sl.edge)
             wv = slot_weights(sl)
             weighted = sl.pts * wv[:, None]
+            xa = augmented(v)
             mom = torch.empty(k, 4, 5, dtype=dt, device=dev)
-            mom[:, :3] = (weighted.view(3 * k, n) @ xa[v].T).view(k, 3, 5)
-            mom[:, 3] = wv @ xa[v].T
-            moments.index_add_(0, sl.edge, mom)
+            mom[:, :3] = (weighted.view(3 * k, n) @ xa.T).view(k, 3, 5)
+            mom[:, 3] = wv @ xa.T
+            slot_moments[sl.edge, sl.half] = mom
+            if pose_graph:
+                yw = (wv[:, None] * xa[None, :3]).view(3 * k, n) @ xa[:3].T  # sum w y y^T per slot
+                slot_yy[sl.edge, sl.half] = yw.view(k, 3, 3)
             del weighted, wv
-        scales, Re, te = _edge_sims(moments)
+        scales, Re, te = _edge_sims(slot_moments.sum(1))
         # Residuals in world units: |p - (s R x + t)| / s, and from them the IRLS weights.
         G = torch.cat([scales[:, None, None] * Re, te[:, :, None]], 2)
         # With ``robust``, IRLS weights w / max(r, eps) turn the squared fit into DUSt3R's
@@ -481,14 +599,14 @@ def global_align(
         if robust and prev_loss is None:
             prev_loss = 0.0
             for v, sl in enumerate(slots):
-                r = _slot_residuals(sl.edge, sl.pts, G, xa[v], scales)
+                r = _slot_residuals(sl.edge, sl.pts, G, augmented(v), scales)
                 prev_loss += float(torch.dot(sl.weight.float().flatten(), r.flatten()))
                 del r
             prev_loss /= max(total_weight, 1e-12)
         eps = 1e-2 * prev_loss + 1e-12 if robust else None
         loss_sum = 0.0
         for v, sl in enumerate(slots):
-            r = _slot_residuals(sl.edge, sl.pts, G, xa[v], scales)
+            r = _slot_residuals(sl.edge, sl.pts, G, augmented(v), scales)
             wf = sl.weight.float()
             loss_sum += float(torch.dot(wf.flatten(), r.flatten()))
             if robust and it < iters:
@@ -499,49 +617,60 @@ def global_align(
         loss = loss_sum / max(total_weight, 1e-12)
         prev_loss = loss
         history.append({"iter": it, "loss": loss, "time": time.perf_counter() - t_start})
-        if it == iters:
+        if it == iters or (it > 0 and abs(history[-2]["loss"] - loss) <= tol * abs(loss)):
             break
-        # Steps 2 and 3 need neither the world points nor their centred copy (the points are
-        # remade from the new cameras below): free them before the targets are allocated.
-        del X, xa
+        if pose_graph:
+            # Straighten what the block steps bend slowly: every view and pair moved at once.
+            xi_v, xi_e = _pose_graph_step(slot_moments, slot_yy, edges, (scales, Re, te), n_views, i0)
+            rot_v, rot_e = rotvec_to_matrix(xi_v[:, :3]), rotvec_to_matrix(xi_e[:, :3])
+            a_v, a_e = xi_v[:, 6].exp(), xi_e[:, 6].exp()
+            R = rot_v @ R
+            t = c + a_v[:, None] * rotate((t - c)[:, None], rot_v)[:, 0] + xi_v[:, 3:6]
+            depth = depth * a_v[:, None]
+            scales = scales / a_e
+            Re = Re @ rot_e.transpose(1, 2)
+            te = te - scales[:, None] * rotate(xi_e[:, None, 3:6], Re)[:, 0]
+        # Steps 2 and 3 need no world points (they are remade from the new cameras below): free
+        # them before the targets are made.
+        del X
+        # 2 and 3, a few views at a time (the targets of all views at once would be 16 bytes per
+        # view and pixel; the LM temporaries some 800 bytes per pixel of the views fitted together).
         # 2. per-view targets: weighted means of the pair predictions in world units,
         # Y_v = sum_slots w T_e^-1(p) / sum_slots w, matrix products per view.
+        # 3. cameras: pose, focal and depth per view, depth eliminated in closed form (cost V*N,
+        # not E*N); warm-started, so one Levenberg-Marquardt step per iteration after the first.
         Rinv = Re.transpose(1, 2) / scales[:, None, None]  # (E, 3, 3)
         Ct = -rotate(te[:, None], Rinv)[:, 0]  # (E, 3)
-        Y = torch.empty(n_views, 3, n, dtype=dt, device=dev)
-        W = torch.empty(n_views, n, dtype=dt, device=dev)
-        for v, sl in enumerate(slots):
-            k = len(sl.edge)
-            wv = slot_weights(sl)
-            weighted = sl.pts * wv[:, None]
-            acc = Rinv[sl.edge].permute(1, 0, 2).reshape(3, 3 * k) @ weighted.view(3 * k, n)
-            acc.addmm_(Ct[sl.edge].T, wv)
-            del weighted
-            W[v] = wv.sum(0)
-            del wv
-            Y[v] = acc / W[v].clamp_min(1e-12) + c[:, None]
-        # 3. cameras: pose, focal and depth per view, depth eliminated in closed form (cost V*N,
-        # not E*N); warm-started, so one Levenberg-Marquardt step per iteration after the first
-        # Views are independent here: fitted a few at a time, the LM temporaries (some 800 bytes
-        # per pixel) stay bounded whatever the number of views.
-        fits = [
-            _fit_cameras(
-                Y[sl],
-                W[sl],
-                a[sl],
-                b[sl],
-                R[sl],
-                t[sl],
-                focal[sl],
+        R_new, t_new, f_new = torch.empty_like(R), torch.empty_like(t), torch.empty_like(focal)
+        for chunk in view_chunks:
+            Y = torch.empty(chunk.stop - chunk.start, 3, n, dtype=dt, device=dev)
+            W = torch.empty(chunk.stop - chunk.start, n, dtype=dt, device=dev)
+            for k_view, sl in enumerate(slots[chunk]):
+                k = len(sl.edge)
+                wv = slot_weights(sl)
+                weighted = sl.pts * wv[:, None]
+                acc = Rinv[sl.edge].permute(1, 0, 2).reshape(3, 3 * k) @ weighted.view(3 * k, n)
+                acc.addmm_(Ct[sl.edge].T, wv)
+                del weighted
+                W[k_view] = wv.sum(0)
+                del wv
+                Y[k_view] = acc / W[k_view].clamp_min(1e-12) + c[:, None]
+            R_new[chunk], t_new[chunk], f_new[chunk], d_new = _fit_cameras(
+                Y,
+                W,
+                a[chunk],
+                b[chunk],
+                R[chunk],
+                t[chunk],
+                focal[chunk],
                 5 * camera_steps if it == 0 else camera_steps,
                 fit_pose=known_cam2world is None,
                 fit_focal=known_focals is None,
                 focal_range=focal_range,
             )
-            for sl in view_chunks
-        ]
-        R, t, f_new, d_new = (torch.cat(parts) for parts in zip(*fits))
-        depth = torch.where(W > 0, d_new, depth)
+            depth[chunk] = torch.where(W > 0, d_new, depth[chunk])
+            del Y, W, d_new
+        R, t = R_new, t_new
         if known_focals is None:
             focal = f_new
         # 4. scale gauge (the objective does not depend on it)
@@ -594,11 +723,17 @@ def global_align(
 FULL_RESOLUTION_STEPS = 3
 
 
-def _world_points(depth, focal, R, t, basis) -> torch.Tensor:
-    """``(V, 3, N)`` world points ``R (d K^-1 [p; 1]) + t`` of ``depth (V, N)``, from
-    ``basis (V, 3, N)`` = the pixels' offsets from the principal point ``(a, b, 1)``."""
-    scale = torch.stack([1 / focal, 1 / focal, torch.ones_like(focal)], 1)[:, :, None]
-    return torch.baddbmm(t[:, :, None], R, basis * (depth[:, None] * scale))
+def _world_points(depth, focal, R, t, a, b, views_at_once: int = 8) -> torch.Tensor:
+    """``(V, 3, N)`` world points ``R (d K^-1 [p; 1]) + t`` of ``depth (V, N)``, with ``a, b (V, N)``
+    the pixels' offsets from the principal point; made ``views_at_once`` views at a time, so the
+    only temporary is a few views' camera-frame points."""
+    out = torch.empty(depth.shape[0], 3, depth.shape[1], dtype=depth.dtype, device=depth.device)
+    for v in range(0, depth.shape[0], views_at_once):
+        sl = slice(v, v + views_at_once)
+        d_over_f = depth[sl] / focal[sl, None]
+        cam = torch.stack([a[sl] * d_over_f, b[sl] * d_over_f, depth[sl]], 1)
+        torch.baddbmm(t[sl, :, None], R[sl], cam, out=out[sl])
+    return out
 
 
 def _full_resolution(
@@ -621,8 +756,9 @@ def _full_resolution(
     (``sims``: world centred on ``c`` -> pair frame centred on ``centre``), read straight from
     the predictions one slot at a time (no per-view copy), then depth for every pixel and
     :data:`FULL_RESOLUTION_STEPS` camera steps on all of them. With ``eps`` (robust), the targets
-    are made twice: with the confidence weights, then with IRLS weights from the residuals of
-    the first pass's points. Returns ``(R, t, focal, depth (V, N), world points (V, 3, N))``."""
+    take IRLS weights from the residuals of the grid's cameras and depth, each grid pixel's
+    depth standing for its ``stride x stride`` block. Returns ``(R, t, focal, depth (V, N),
+    world points (V, 3, N))``."""
     R, t, focal = cameras
     h, w = pairs.pts1.shape[1:3]
     n, dt = h * w, torch.float32
@@ -635,7 +771,6 @@ def _full_resolution(
         halves[i].append((e, 0))
         halves[j].append((e, 1))
     a, b = (x.reshape(n_views, n) for x in _pixel_offsets(h, w, pp, dt, R.device))
-    basis = torch.stack([a, b, torch.ones_like(a)], 1)
 
     def targets(X: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         Y = torch.empty(n_views, 3, n, dtype=dt)
@@ -672,12 +807,12 @@ def _full_resolution(
         if fit_focal:
             focal = f_new
 
-    Y, Wt = targets(None)
-    if eps is not None:
-        fit(Y, Wt, 0)  # depth at the grid's cameras, for the residuals of the IRLS weights
-        Y, Wt = targets(_world_points(depth, focal, R, t, basis))
+    # Robust: the IRLS weights come from the residuals of the grid's cameras and depth (repeated
+    # over each block), one pass over the predictions. Exact pairs stay exact: every slot of a
+    # pixel then agrees, whatever its weight.
+    Y, Wt = targets(None if eps is None else _world_points(depth, focal, R, t, a, b))
     fit(Y, Wt, FULL_RESOLUTION_STEPS)
-    return R, t, focal, depth, _world_points(depth, focal, R, t, basis)
+    return R, t, focal, depth, _world_points(depth, focal, R, t, a, b)
 
 
 def _max_confidence(pairs: PairPredictions, n_views: int) -> torch.Tensor:

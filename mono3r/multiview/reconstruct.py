@@ -180,7 +180,7 @@ def reconstruct(
     memory_gb: float | None = None,
     progress: bool = True,
     pair_dtype: str = "fp32",
-    align_stride: int = 1,
+    align_stride: int | str = "auto",
     cache=None,
 ) -> Scene | None:
     """Reconstruct a scene from images (a folder or a list of files). Under ``torchrun`` the
@@ -199,7 +199,8 @@ def reconstruct(
     branches' heads and the refiner too (faster, a little less accurate: see ``bench/multiview.py``).
     ``pair_dtype`` 'fp16' holds the pair predictions in float16 until alignment (half their
     memory; see ``bench/large.py --pair-dtype``). ``align_stride`` k runs global alignment's
-    iterations on every k-th pixel, then fits every pixel (:func:`global_align`'s ``stride``).
+    iterations on every k-th pixel, then fits every pixel (:func:`global_align`'s ``stride``;
+    ``"auto"``: 1 up to about 40 views of 224 x 224, else 2).
     ``cache`` (a folder): encodings and pair predictions are written there as they are made, and
     a run killed part-way resumes from them with the same result
     (:class:`~mono3r.multiview.cache.InferenceCache`).
