@@ -182,3 +182,43 @@ def test_strided_alignment_with_noise_stays_close_to_full():
     assert rot < rot_full + 0.3 and cerr < c_full + 0.01, (rot, rot_full, cerr, c_full)
     with pytest.raises(ValueError, match="stride"):
         global_align(pairs, stride=0)
+
+
+def test_pose_graph_step_straightens_a_long_ring_of_views():
+    # 24 views paired only with their 2 neighbours each way (a ring): the block steps alone move
+    # a bend along the ring by about one pair per iteration.
+    depth, K, c2w = _scene(n=24, h=12, w=16, seed=5)
+    pairs = _pairs(depth, K, c2w, noise=0.02, seed=5, graph="swin-2")
+    with_step = global_align(pairs, iters=4, tol=0)
+    without = global_align(pairs, iters=4, tol=0, pose_graph=False)
+    long_run = global_align(pairs, iters=60, tol=0, pose_graph=False)
+    rot_with, c_with, _ = _pose_errors(with_step, c2w)
+    rot_without, c_without, _ = _pose_errors(without, c2w)
+    rot_long, _, _ = _pose_errors(long_run, c2w)
+    assert rot_with < 0.5 * rot_without, (rot_with, rot_without)
+    assert c_with < c_without, (c_with, c_without)
+    # 4 iterations with the step get about as far as 60 without it
+    assert rot_with < 1.5 * rot_long, (rot_with, rot_long)
+    assert with_step.history[-1]["loss"] <= without.history[-1]["loss"]
+
+
+def test_iterations_stop_when_the_loss_stops_changing():
+    depth, K, c2w = _scene(n=6, seed=3)
+    pairs = _pairs(depth, K, c2w, noise=0.01, seed=3)
+    res = global_align(pairs, iters=50)
+    losses = [h["loss"] for h in res.history]
+    assert len(losses) < 50
+    assert abs(losses[-2] - losses[-1]) <= 1e-5 * losses[-1]
+    assert all(abs(a - b) > 1e-5 * b for a, b in zip(losses[:-2], losses[1:-1]))
+    # tol=0 runs every iteration
+    assert len(global_align(pairs, iters=12, tol=0).history) == 13
+
+
+def test_auto_stride_is_one_for_small_scenes_and_two_for_large():
+    from mono3r.multiview.align import AUTO_STRIDE_PIXELS, auto_stride
+
+    assert auto_stride(10, 224, 224) == 1
+    assert auto_stride(100, 224, 224) == 2
+    assert auto_stride(1, 1, AUTO_STRIDE_PIXELS) == 1 and auto_stride(1, 1, AUTO_STRIDE_PIXELS + 1) == 2
+    with pytest.raises(ValueError, match="'auto'"):
+        global_align(_pairs(*_scene()), stride="two")
