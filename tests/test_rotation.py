@@ -36,3 +36,18 @@ def test_nearest_rotation_matches_roma_and_is_proper():
     # a rotation is its own nearest rotation
     Q = roma.random_rotmat(8, dtype=torch.float64)
     torch.testing.assert_close(nearest_rotation(Q), Q)
+
+
+def test_nearest_rotation_of_half_precision_input_is_solved_in_float32():
+    m = roma.random_rotmat(4, dtype=torch.float32) * 2.0
+    for dtype in (torch.bfloat16, torch.float16):
+        R = nearest_rotation(m.to(dtype))
+        assert R.dtype == dtype
+        torch.testing.assert_close(R.float(), nearest_rotation(m.to(dtype).float()).to(dtype).float())
+
+
+def test_nearest_rotation_under_bf16_autocast():
+    m = roma.random_rotmat(3, dtype=torch.float32)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        R = nearest_rotation(m)
+    torch.testing.assert_close(R, m, atol=1e-5, rtol=0)

@@ -33,8 +33,11 @@ def rotvec_to_matrix(v: torch.Tensor) -> torch.Tensor:
 
 def nearest_rotation(m: torch.Tensor) -> torch.Tensor:
     """``(..., 3, 3)``: the proper rotation nearest to ``m`` in the Frobenius norm, i.e. the ``R``
-    maximising ``tr(R^T m)``: ``U diag(1, 1, det(U V^T)) V^T`` from the SVD ``m = U S V^T``."""
-    u, _, vh = torch.linalg.svd(m)
-    d = torch.linalg.det(u @ vh)
-    u = torch.cat([u[..., :2], u[..., 2:] * d[..., None, None]], -1)
-    return u @ vh
+    maximising ``tr(R^T m)``: ``U diag(1, 1, det(U V^T)) V^T`` from the SVD ``m = U S V^T``
+    (half-precision input is solved in float32 and returned in its own dtype)."""
+    half = m.dtype in (torch.float16, torch.bfloat16)  # (no half-precision SVD or det on CPU)
+    with torch.autocast(m.device.type, enabled=False):  # autocast would make the products half again
+        u, _, vh = torch.linalg.svd(m.float() if half else m)
+        d = torch.linalg.det(u @ vh)
+        u = torch.cat([u[..., :2], u[..., 2:] * d[..., None, None]], -1)
+        return (u @ vh).to(m.dtype)
