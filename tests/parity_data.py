@@ -123,9 +123,9 @@ TRIM = {
     ),
     "moge/tiny_v1/vectors.safetensors": (
         "intermediates of image 'L' (every layer), and of 'A' the head sub-blocks 'L' has no vectors of",
-        lambda k: "/inter/" not in k
-        or "/inter/L/" in k
-        or ("/inter/A/" in k and k.split("/")[3].startswith(_MOGE_V1_A_ONLY)),
+        lambda k: (
+            "/inter/" not in k or "/inter/L/" in k or ("/inter/A/" in k and k.split("/")[3].startswith(_MOGE_V1_A_ONLY))
+        ),
     ),
     "moge/tiny_v2/vectors.safetensors": (
         "intermediates of image 'L' only (a superset of the layers stored for 'A' and 'P')",
