@@ -402,6 +402,31 @@ INIT_SUBSAMPLE = 4
 CAMERA_FIT_PIXELS = 200_000
 
 
+def _fit_views_in_chunks(
+    targets, a, b, R, t, focal, depth, steps: int, fit_pose: bool, fit_focal: bool, focal_range
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Targets and camera fits (:func:`_fit_cameras`) a few views at a time, so that neither the
+    targets of all views (16 bytes per view and pixel) nor the LM temporaries of more than
+    :data:`CAMERA_FIT_PIXELS` pixels are alive at once; views are independent here.
+
+    ``targets(chunk) -> (Y (k, 3, N), W (k, N))`` for the views of ``chunk`` (a slice); it may
+    read ``R, t, focal`` and the rows of ``depth`` of its own chunk, which are still the input
+    values then. ``depth (V, N)`` is updated in place where ``W > 0`` (elsewhere it keeps its
+    value). Returns the new ``(R, t, focal)``."""
+    n_views, n = depth.shape
+    per_chunk = max(1, CAMERA_FIT_PIXELS // n)
+    R_new, t_new, f_new = torch.empty_like(R), torch.empty_like(t), torch.empty_like(focal)
+    for v in range(0, n_views, per_chunk):
+        chunk = slice(v, min(v + per_chunk, n_views))
+        Y, W = targets(chunk)
+        R_new[chunk], t_new[chunk], f_new[chunk], d_new = _fit_cameras(
+            Y, W, a[chunk], b[chunk], R[chunk], t[chunk], focal[chunk], steps, fit_pose, fit_focal, focal_range
+        )
+        depth[chunk] = torch.where(W > 0, d_new, depth[chunk])
+        del Y, W, d_new
+    return R_new, t_new, (f_new if fit_focal else focal)
+
+
 @activations_in_heap()  # its per-iteration temporaries are 100+ MB: reuse their pages
 def global_align(
     pairs: PairPredictions,
@@ -558,8 +583,6 @@ def global_align(
     irls_eps = None  # the eps of the IRLS weights in sl.irls; None: they are the plain weights
     prev_loss = None  # the last pass's loss (robust: sets the IRLS floor eps)
     history = []
-    per_chunk = max(1, CAMERA_FIT_PIXELS // n)
-    view_chunks = [slice(v, min(v + per_chunk, n_views)) for v in range(0, n_views, per_chunk)]
 
     def slot_weights(sl: _ViewSlots) -> torch.Tensor:
         """``(S, N)`` float32: the current pass's weights of a view's slots."""
@@ -633,16 +656,15 @@ def global_align(
         # Steps 2 and 3 need no world points (they are remade from the new cameras below): free
         # them before the targets are made.
         del X
-        # 2 and 3, a few views at a time (the targets of all views at once would be 16 bytes per
-        # view and pixel; the LM temporaries some 800 bytes per pixel of the views fitted together).
+        # 2 and 3, a few views at a time (:func:`_fit_views_in_chunks`).
         # 2. per-view targets: weighted means of the pair predictions in world units,
         # Y_v = sum_slots w T_e^-1(p) / sum_slots w, matrix products per view.
         # 3. cameras: pose, focal and depth per view, depth eliminated in closed form (cost V*N,
         # not E*N); warm-started, so one Levenberg-Marquardt step per iteration after the first.
         Rinv = Re.transpose(1, 2) / scales[:, None, None]  # (E, 3, 3)
         Ct = -rotate(te[:, None], Rinv)[:, 0]  # (E, 3)
-        R_new, t_new, f_new = torch.empty_like(R), torch.empty_like(t), torch.empty_like(focal)
-        for chunk in view_chunks:
+
+        def chunk_targets(chunk: slice, Rinv=Rinv, Ct=Ct, c=c) -> tuple[torch.Tensor, torch.Tensor]:
             Y = torch.empty(chunk.stop - chunk.start, 3, n, dtype=dt, device=dev)
             W = torch.empty(chunk.stop - chunk.start, n, dtype=dt, device=dev)
             for k_view, sl in enumerate(slots[chunk]):
@@ -655,24 +677,21 @@ def global_align(
                 W[k_view] = wv.sum(0)
                 del wv
                 Y[k_view] = acc / W[k_view].clamp_min(1e-12) + c[:, None]
-            R_new[chunk], t_new[chunk], f_new[chunk], d_new = _fit_cameras(
-                Y,
-                W,
-                a[chunk],
-                b[chunk],
-                R[chunk],
-                t[chunk],
-                focal[chunk],
-                5 * camera_steps if it == 0 else camera_steps,
-                fit_pose=known_cam2world is None,
-                fit_focal=known_focals is None,
-                focal_range=focal_range,
-            )
-            depth[chunk] = torch.where(W > 0, d_new, depth[chunk])
-            del Y, W, d_new
-        R, t = R_new, t_new
-        if known_focals is None:
-            focal = f_new
+            return Y, W
+
+        R, t, focal = _fit_views_in_chunks(
+            chunk_targets,
+            a,
+            b,
+            R,
+            t,
+            focal,
+            depth,
+            5 * camera_steps if it == 0 else camera_steps,
+            fit_pose=known_cam2world is None,
+            fit_focal=known_focals is None,
+            focal_range=focal_range,
+        )
         # 4. scale gauge (the objective does not depend on it)
         if known_cam2world is None:
             s = torch.exp(scales.log().mean())
@@ -772,13 +791,23 @@ def _full_resolution(
         halves[j].append((e, 1))
     a, b = (x.reshape(n_views, n) for x in _pixel_offsets(h, w, pp, dt, R.device))
 
-    def targets(X: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        Y = torch.empty(n_views, 3, n, dtype=dt)
-        Wt = torch.empty(n_views, n, dtype=dt)
-        for v in range(n_views):
+    # Pixels no pair weighs keep the grid's depth, repeated over each stride x stride block.
+    depth = grid_depth.repeat_interleave(stride, 1).repeat_interleave(stride, 2)[:, :h, :w].reshape(n_views, n)
+    ones = torch.ones(1, n, dtype=dt)
+
+    def targets(chunk: slice) -> tuple[torch.Tensor, torch.Tensor]:
+        # Robust: the IRLS weights come from the residuals of the grid's cameras and depth
+        # (repeated over each block), one pass over the predictions. Exact pairs stay exact:
+        # every slot of a pixel then agrees, whatever its weight.
+        X = None
+        if eps is not None:
+            X = _world_points(depth[chunk], focal[chunk], R[chunk], t[chunk], a[chunk], b[chunk])
+        Y = torch.empty(chunk.stop - chunk.start, 3, n, dtype=dt)
+        Wt = torch.empty(chunk.stop - chunk.start, n, dtype=dt)
+        for k_view, v in enumerate(range(chunk.start, chunk.stop)):
             acc = torch.zeros(3, n, dtype=dt)
             wsum = torch.zeros(n, dtype=dt)
-            xa = None if X is None else torch.cat([X[v] - c[:, None], torch.ones(1, n, dtype=dt)])
+            xa = None if X is None else torch.cat([X[k_view] - c[:, None], ones])
             for e, half in halves[v]:
                 pts = (pairs.pts1 if half == 0 else pairs.pts2)[e].reshape(n, 3).T.float() - centre[e][:, None]
                 wv = _confidence_weight((pairs.conf1 if half == 0 else pairs.conf2)[e].reshape(n), min_conf)
@@ -787,31 +816,13 @@ def _full_resolution(
                     wv = wv / r.clamp_min(eps)
                 acc.addmm_(Rinv[e], pts * wv).addcmul_(Ct[e][:, None], wv[None])
                 wsum += wv
-            Wt[v] = wsum
-            Y[v] = acc / wsum.clamp_min(1e-12) + c[:, None]
+            Wt[k_view] = wsum
+            Y[k_view] = acc / wsum.clamp_min(1e-12) + c[:, None]
         return Y, Wt
 
-    per_chunk = max(1, CAMERA_FIT_PIXELS // n)
-    chunks = [slice(v, min(v + per_chunk, n_views)) for v in range(0, n_views, per_chunk)]
-    # Pixels no pair weighs keep the grid's depth, repeated over each stride x stride block.
-    depth = grid_depth.repeat_interleave(stride, 1).repeat_interleave(stride, 2)[:, :h, :w].reshape(n_views, n)
-
-    def fit(Y, Wt, steps):
-        nonlocal R, t, focal, depth
-        fits = [
-            _fit_cameras(Y[sl], Wt[sl], a[sl], b[sl], R[sl], t[sl], focal[sl], steps, fit_pose, fit_focal, focal_range)
-            for sl in chunks
-        ]
-        R, t, f_new, d_new = (torch.cat(parts) for parts in zip(*fits))
-        depth = torch.where(Wt > 0, d_new, depth)
-        if fit_focal:
-            focal = f_new
-
-    # Robust: the IRLS weights come from the residuals of the grid's cameras and depth (repeated
-    # over each block), one pass over the predictions. Exact pairs stay exact: every slot of a
-    # pixel then agrees, whatever its weight.
-    Y, Wt = targets(None if eps is None else _world_points(depth, focal, R, t, a, b))
-    fit(Y, Wt, FULL_RESOLUTION_STEPS)
+    R, t, focal = _fit_views_in_chunks(
+        targets, a, b, R, t, focal, depth, FULL_RESOLUTION_STEPS, fit_pose, fit_focal, focal_range
+    )
     return R, t, focal, depth, _world_points(depth, focal, R, t, a, b)
 
 
