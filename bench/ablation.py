@@ -12,13 +12,14 @@ varies differs:
 | N=1 .. N=4 | refinement iterations N (last 2 decoder blocks + heads + refiner trained) |
 | Opt.1 | heads + refiner trained (no decoder block) |
 | Opt.2 | the refiner alone |
+| Variant 1 | no refiner: the mono pointmap as 3 more input channels; encoder, decoder, heads trained |
+| Variant 2 | no refiner: mono features fused at decoder blocks 0, L/3, 2L/3, L-1; decoder, heads trained |
 
 Then every row is scored in one ``mono3r eval --benchmark synthetic-heldout`` pass (resumable:
 finished sequences are kept) and ``docs/ablation.md`` is written: pose (mAA@30, RRA@15,
 RTA@15), depth AbsRel overall and on textureless / repetitive pixels, and training time. A row
-whose run folder already holds its final step is not retrained. The paper's Variant 1 (mono
-pointmap as 3 extra input channels) and Variant 2 (decoder-level fusion of mono features) need
-architectures this repository does not build; the table lists them as such.
+whose run folder already holds its final step is not retrained. The variants are
+``mono3r train --stage mono3r --fusion input|decoder`` (:mod:`mono3r.models.fusion`).
 """
 
 from __future__ import annotations
@@ -38,16 +39,14 @@ ROWS = {
     "N=4": ["--refine-iters", "4"],
     "Opt.1": ["--refine-iters", "2", "--trainable", "heads-refiner"],
     "Opt.2": ["--refine-iters", "2", "--trainable", "refiner"],
-}
-NOT_BUILT = {
-    "Variant 1": "mono pointmap concatenated to the image (6-channel patch embedding): not built",
-    "Variant 2": "decoder-level fusion of mono features: not built",
+    "Variant 1": ["--fusion", "input"],
+    "Variant 2": ["--fusion", "decoder"],
 }
 COLUMNS = ["mAA@30", "RRA@15", "RTA@15", "absrel@all", "absrel@textureless", "absrel@repetitive"]
 
 
 def _folder(row: str) -> str:
-    return row.replace("=", "").replace(".", "")
+    return row.replace("=", "").replace(".", "").replace(" ", "")
 
 
 def _finished(run: Path, steps: int) -> bool:
@@ -120,8 +119,6 @@ def main(argv=None) -> int:
         lines.append(
             f"| {r} | " + " | ".join(f"{float(vals[c]):.3f}" for c in COLUMNS) + f" | {_train_time(runs[r]) / 60:.1f} |"
         )
-    for name, why in NOT_BUILT.items():
-        lines.append(f"| {name} | " + " | ".join("-" for _ in COLUMNS) + f" | {why} |")
     Path(a.doc).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

@@ -218,13 +218,16 @@ def _cmd_train(args) -> int:
     from .checkpoints import load_monocular, load_pairwise
     from .data import DatasetMix, PairDataset, dust3r_dataset
     from .models import Mono3R
-    from .train import Mono3RTask, MonocularTask, PairwiseTask, StageSpec, TrainConfig, train
+    from .train import FusionTask, Mono3RTask, MonocularTask, PairwiseTask, StageSpec, TrainConfig, train
 
+    if args.fusion != "refine" and args.stage != "mono3r":
+        raise ValueError("--fusion applies to --stage mono3r only (the paper's Variant 1 / 2 of that stage)")
     spec = StageSpec(
         args.stage,
         train_decoder_blocks=args.train_decoder_blocks,
         trainable=args.trainable,
         refine_iters=args.refine_iters,
+        fusion=args.fusion,
     )
     if args.stage == "pairwise":
         task = PairwiseTask(spec, load_pairwise(args.init) if args.init else None)
@@ -232,6 +235,15 @@ def _cmd_train(args) -> int:
             raise ValueError("--train-decoder-blocks with --stage pairwise fine-tunes a trained network: give --init")
     elif args.stage == "monocular":
         task = MonocularTask(spec, load_monocular(args.init) if args.init else None)
+    elif args.fusion != "refine":
+        from .checkpoints.mono3r import load_fusion
+
+        if args.init:
+            task = FusionTask(spec, load_fusion(args.init))
+        elif args.pairwise and args.monocular:
+            task = FusionTask(spec, load_pairwise(args.pairwise), load_monocular(args.monocular))
+        else:
+            raise ValueError(f"--fusion {args.fusion} needs --pairwise CKPT and --monocular CKPT (or --init VARIANT)")
     else:
         if args.init:
             m = Mono3R.load(args.init)
@@ -538,6 +550,14 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["paper", "heads-refiner", "refiner"],
         default="paper",
         help="mono3r: K decoder blocks + heads + refiner (paper), heads + refiner (Opt.1), refiner only (Opt.2)",
+    )
+    tr.add_argument(
+        "--fusion",
+        choices=["refine", "input", "decoder"],
+        default="refine",
+        help="mono3r: how monocular cues enter: the paper's refinement, or its ablation Variant 1 (mono pointmap "
+        "as 3 more input channels; encoder, decoder and heads trained) or Variant 2 (mono features fused at "
+        "decoder blocks 0, L/3, 2L/3, L-1; decoder and heads trained)",
     )
     tr.add_argument("--steps", type=_int_at_least(1), default=1000, help="optimizer steps in all")
     tr.add_argument("--batch-size", type=_int_at_least(1), default=8, help="pairs per step and rank")

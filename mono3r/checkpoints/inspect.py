@@ -115,4 +115,15 @@ def _describe_ours(path) -> CheckpointInfo:
         }
         n = pw.num_parameters + mono.num_parameters + n_ref
         return CheckpointInfo(fmt_name, "Mono3R (pairwise + monocular + refiner)", "Mono3R", n, details)
+    if kind == "mono-fusion":
+        from ..models.fusion import VARIANT_NAMES, MonoFusionNet
+        from .mono3r import fusion_configs
+
+        pcfg, (mono_cls, mono_cfg), fusion = fusion_configs(path, config)
+        net = _on_meta(lambda: MonoFusionNet(pcfg, mono_cls(**mono_cfg), fusion))
+        pw = _describe_pairwise(fmt_name, net)
+        mono = _describe_monocular(fmt_name, net.monocular)
+        details = {"pairwise": pw.architecture, "monocular": mono.architecture, "fusion": VARIANT_NAMES[fusion]}
+        n = sum(p.numel() for p in net.parameters())
+        return CheckpointInfo(fmt_name, f"ablation {VARIANT_NAMES[fusion]}", "Mono3R ablation variant", n, details)
     raise CheckpointError(path, f"unknown model kind {excerpt(kind)} in mono3r metadata")

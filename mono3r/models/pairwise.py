@@ -102,7 +102,9 @@ class PairwiseEncoding:
     """Encoder output for a batch of images (computed once per image in multi-view runs).
 
     tokens: ``(B, N, C_enc)`` after ``enc_norm``; positions: ``(B, N, 2)`` (row, col) int64;
-    true_shape: ``(B, 2)`` int; image_hw: the stored tensor's ``(H, W)``.
+    true_shape: ``(B, 2)`` int; image_hw: the stored tensor's ``(H, W)``; side: ``(B, N, C)``
+    per-token input of the decoder, in the tokens' order (the monocular feature tokens of
+    :class:`~mono3r.models.fusion.MonoFusionNet`'s decoder fusion), None for DUSt3R.
     """
 
     tokens: torch.Tensor
@@ -110,10 +112,12 @@ class PairwiseEncoding:
     true_shape: torch.Tensor
     image_hw: tuple[int, int]
     transposed: torch.Tensor | None = None  # (B,) bool: portrait stored landscape; None: none are
+    side: torch.Tensor | None = None
 
     def __getitem__(self, idx) -> PairwiseEncoding:
         tr = None if self.transposed is None else self.transposed[idx]
-        return PairwiseEncoding(self.tokens[idx], self.positions[idx], self.true_shape[idx], self.image_hw, tr)
+        side = None if self.side is None else self.side[idx]
+        return PairwiseEncoding(self.tokens[idx], self.positions[idx], self.true_shape[idx], self.image_hw, tr, side)
 
     @staticmethod
     def cat(items: list[PairwiseEncoding]) -> PairwiseEncoding:
@@ -130,12 +134,16 @@ class PairwiseEncoding:
                     for e in items
                 ]
             )
+        sides = [e.side for e in items]
+        if any(s is None for s in sides) and not all(s is None for s in sides):
+            raise ValueError("cannot batch encodings with and without decoder side inputs")
         return PairwiseEncoding(
             torch.cat([e.tokens for e in items]),
             torch.cat([e.positions for e in items]),
             torch.cat([e.true_shape for e in items]),
             items[0].image_hw,
             tr,
+            None if sides[0] is None else torch.cat(sides),
         )
 
 
@@ -317,7 +325,8 @@ class PairwiseNet(nn.Module):
         r1 = rope_table(enc1.positions, hd, self.cfg.rope_base).to(dt)
         r2 = rope_table(enc2.positions, hd, self.cfg.rope_base).to(dt)
         out1, out2 = [enc1.tokens], [enc2.tokens]
-        for blk1, blk2 in zip(self.dec_blocks, self.dec_blocks2):
+        for k, (blk1, blk2) in enumerate(zip(self.dec_blocks, self.dec_blocks2)):
+            f1, f2 = self.decoder_input(k, f1, f2, enc1, enc2)
             # Lockstep: both blocks read the other view's tokens from the previous layer.
             f1, f2 = blk1(f1, f2, r1, r2), blk2(f2, f1, r2, r1)
             out1.append(f1)
@@ -325,6 +334,13 @@ class PairwiseNet(nn.Module):
         out1[-1] = self.dec_norm(out1[-1])
         out2[-1] = self.dec_norm(out2[-1])
         return out1, out2
+
+    def decoder_input(
+        self, k: int, f1: torch.Tensor, f2: torch.Tensor, enc1: PairwiseEncoding, enc2: PairwiseEncoding
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The tokens ``(B, N, C_dec)`` decoder block ``k`` of each view reads: unchanged in DUSt3R
+        (a subclass fuses other inputs here, see :class:`~mono3r.models.fusion.MonoFusionNet`)."""
+        return f1, f2
 
     def _run_head(self, head: nn.Module, tokens: list[torch.Tensor], enc: PairwiseEncoding):
         """Head per orientation group; results in storage layout ``(B, H, W, ...)``."""

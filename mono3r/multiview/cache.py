@@ -103,7 +103,7 @@ class InferenceCache:
         t = load_file(self._encodings_path)
         meta = json.loads(t.pop("__meta__").numpy().tobytes().decode())
         enc = PairwiseEncoding(
-            t["tokens"], t["positions"], t["true_shape"], tuple(meta["image_hw"]), t.get("transposed")
+            t["tokens"], t["positions"], t["true_shape"], tuple(meta["image_hw"]), t.get("transposed"), t.get("side")
         )
         mono = MonoPrediction(t["mono_points"], t["mono_valid"], t["mono_feature"]) if "mono_points" in t else None
         return enc, mono
@@ -112,6 +112,8 @@ class InferenceCache:
         t = {"tokens": enc.tokens, "positions": enc.positions, "true_shape": enc.true_shape}
         if enc.transposed is not None:
             t["transposed"] = enc.transposed
+        if enc.side is not None:
+            t["side"] = enc.side
         if mono is not None:
             t |= {"mono_points": mono.points, "mono_valid": mono.valid, "mono_feature": mono.feature}
         meta = json.dumps({"image_hw": list(enc.image_hw)}).encode()

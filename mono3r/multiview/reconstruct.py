@@ -14,6 +14,7 @@ from ..io.images import View, load_images
 from ..io.scene import Scene
 from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
 from ..models.cpu_inference import WINOGRAD_MIN_CHANNELS, optimize_for_cpu_inference_
+from ..models.fusion import MonoFusionNet
 from ..models.layers.precision import cpu_has_native, half_precision_compute
 from .align import global_align
 from .inference import PAIR_DTYPES, StagedModel, distributed_world, pair_bytes, run_pairs_distributed
@@ -21,11 +22,16 @@ from .pairs import image_descriptors, is_retrieval, make_pairs, max_images_for, 
 
 
 def load_model(checkpoint, mono=None) -> PairwiseNet | Mono3R:
-    """A Mono3R checkpoint (ours), or a DUSt3R checkpoint (+ optional MoGe one: fresh refiner).
-    Each may be a path, a shipped name or a Hugging Face repo id / alias."""
+    """A Mono3R checkpoint (ours), one of the paper's ablation variants (ours, kind
+    ``mono-fusion``: a :class:`~mono3r.models.fusion.MonoFusionNet`), or a DUSt3R checkpoint (+
+    optional MoGe one: fresh refiner). Each may be a path, a shipped name or a Hugging Face repo
+    id / alias."""
     checkpoint, mono = resolve_hub(checkpoint), resolve_hub(mono)
     from ..checkpoints import load_pairwise
+    from ..checkpoints.mono3r import load_fusion
 
+    if _is_fusion_file(checkpoint, mono):
+        return load_fusion(checkpoint)
     if _is_mono3r_file(checkpoint, mono):
         return Mono3R.load(checkpoint)
     if mono is not None:
@@ -42,7 +48,7 @@ def trained_size(checkpoint) -> int:
     if detect_format(checkpoint) != "ours":
         return 512
     kind, config, _ = read_ours(checkpoint, prefix="\0")
-    cfg = config.get("pairwise", config) if kind == "mono3r" else config
+    cfg = config.get("pairwise", config) if kind in ("mono3r", "mono-fusion") else config
     img = cfg.get("img_size", 512) if isinstance(cfg, dict) else 512
     return int(max(img) if isinstance(img, (list, tuple)) else img)
 
@@ -56,6 +62,19 @@ def _is_mono3r_file(checkpoint, mono=None) -> bool:
     own = detect_format(checkpoint) == "ours" and ours_kind(checkpoint) == "mono3r"
     if own and mono is not None:
         raise ValueError(f"{checkpoint} is a Mono3R checkpoint with its own monocular branch; drop --mono")
+    return own
+
+
+def _is_fusion_file(checkpoint, mono=None) -> bool:
+    """True for one of the paper's ablation variants in our format (it brings its own monocular
+    branch, so a separate ``mono`` checkpoint is an error)."""
+    from ..checkpoints.dust3r import detect_format
+    from ..checkpoints.mono3r import FUSION_KIND
+    from ..checkpoints.state_dict import ours_kind
+
+    own = detect_format(checkpoint) == "ours" and ours_kind(checkpoint) == FUSION_KIND
+    if own and mono is not None:
+        raise ValueError(f"{checkpoint} is an ablation variant with its own monocular branch; drop --mono")
     return own
 
 
@@ -91,9 +110,10 @@ def staged_model(
     read (and cast to ``half``, converted for CPU inference when ``cpu``) only when
     :func:`run_pairs` needs it. ``check_pairwise(net)`` runs right after the pairwise load."""
     from ..checkpoints import load_monocular, load_pairwise
-    from ..checkpoints.mono3r import load_mono3r_part
+    from ..checkpoints.mono3r import load_fusion, load_mono3r_part
 
-    own = _is_mono3r_file(checkpoint, mono)
+    fused = _is_fusion_file(checkpoint, mono)
+    own = not fused and _is_mono3r_file(checkpoint, mono)
 
     def prepare(module, winograd: bool = True):
         if isinstance(module, Refiner):  # all heads, no transformer: half precision only with half_heads
@@ -106,7 +126,10 @@ def staged_model(
         return module
 
     def pairwise():
-        net = load_mono3r_part(checkpoint, "pairwise") if own else load_pairwise(checkpoint)
+        if fused:  # one network with its monocular branch inside, released with the encoder
+            net = load_fusion(checkpoint)
+        else:
+            net = load_mono3r_part(checkpoint, "pairwise") if own else load_pairwise(checkpoint)
         if check_pairwise is not None:
             check_pairwise(net)
         if own or mono is not None:
@@ -233,7 +256,9 @@ def reconstruct(
         if cpu and half is not None and not cpu_has_native(half):
             warnings.warn(_slow_half_message(half), stacklevel=2)
         model = staged_model(checkpoint, mono, half, half_heads, cpu=cpu, check_pairwise=check_size)
-        if model.load_monocular is None:
+        if _is_fusion_file(checkpoint):
+            model_name = f"ablation variant ({checkpoint}; monocular cues fused, no refiner)"
+        elif model.load_monocular is None:
             model_name = f"pairwise only ({checkpoint})"
         elif mono is not None:
             # A DUSt3R checkpoint + MoGe: the refiner is built fresh, i.e. the identity.
@@ -247,7 +272,9 @@ def reconstruct(
         net = model.pairwise if isinstance(model, Mono3R) else model
         size = size or max(net.cfg.img_size)
         check_size(net)
-        if isinstance(model, Mono3R) and model.refiner.is_identity():
+        if isinstance(model, MonoFusionNet):
+            model_name = f"ablation {model.variant_name}"
+        elif isinstance(model, Mono3R) and model.refiner.is_identity():
             model_name = "pairwise only (Mono3R with an untrained, identity refiner)"
         else:
             model_name = "Mono3R" if isinstance(model, Mono3R) else "pairwise only"

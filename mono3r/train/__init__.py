@@ -2,9 +2,10 @@
 
 from .loop import TrainConfig, train
 from .losses import LossOutput, moge_loss, mono3r_loss, pair_loss, refine_loss
-from .stages import MINI_MONOCULAR, MINI_PAIRWISE, Mono3RTask, MonocularTask, PairwiseTask, StageSpec
+from .stages import MINI_MONOCULAR, MINI_PAIRWISE, FusionTask, Mono3RTask, MonocularTask, PairwiseTask, StageSpec
 
 __all__ = [
+    "FusionTask",
     "LossOutput",
     "MINI_MONOCULAR",
     "MINI_PAIRWISE",

@@ -9,6 +9,8 @@
 - ``mono3r``: the paper's stage. Monocular branch frozen; trained: the last ``k`` decoder blocks
   and heads + refiner (``paper``), heads + refiner (``heads-refiner``, the paper's Opt.1) or the
   refiner alone (``refiner``, Opt.2); ``L_pair + L_refine`` over ``N`` refinement iterations.
+  With ``fusion`` ``input`` or ``decoder`` it trains the paper's Variant 1 or 2 instead
+  (:class:`~mono3r.models.fusion.MonoFusionNet`, ``L_pair``; no refiner).
 
 Batches are ``(view1, view2)`` dicts from :class:`~mono3r.data.ViewPairDataset`.
 """
@@ -23,6 +25,7 @@ from torch import nn
 
 from ..geometry.pointmaps import depth_to_points
 from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
+from ..models.fusion import MonoFusionNet
 from ..models.monocular import MoGeV1
 from ..models.pairwise import PairwiseConfig
 from .losses import moge_loss, mono3r_loss, pair_loss, refine_loss
@@ -59,6 +62,7 @@ MINI_MONOCULAR = dict(
     last_conv_size=1,
 )
 TRAINABLE = ("paper", "heads-refiner", "refiner")
+FUSION_CHOICES = ("refine", "input", "decoder")  # the paper's refinement, its Variant 1, its Variant 2
 STAGES = ("pairwise", "monocular", "mono3r")
 
 
@@ -120,9 +124,13 @@ class StageSpec:
     train_decoder_blocks: int | None = None  # None: the stage's default
     trainable: str = "paper"
     refine_iters: int = 2
+    fusion: str = "refine"  # mono3r stage: see FUSION_CHOICES
 
     def to_dict(self) -> dict:
-        return dict(self.__dict__)
+        d = dict(self.__dict__)
+        if d["fusion"] == "refine":  # states written before the variants existed stay resumable
+            del d["fusion"]
+        return d
 
 
 class Task:
@@ -228,6 +236,37 @@ class Mono3RTask(Task):
 
     def export(self, path):
         self.model.save(path)
+
+
+class FusionTask(PairwiseTask):
+    """The paper's Variant 1 / 2 (``spec.fusion`` ``input`` / ``decoder``): a
+    :class:`~mono3r.models.fusion.MonoFusionNet` built on a trained pairwise network, trained with
+    ``L_pair`` on what the paper trains for that variant (see ``trainable_modules``)."""
+
+    def __init__(self, spec: StageSpec, pairwise: PairwiseNet | MonoFusionNet, monocular: MoGeV1 | None = None):
+        if spec.fusion not in ("input", "decoder"):
+            raise ValueError(f"fusion={spec.fusion!r}: FusionTask trains 'input' or 'decoder'")
+        if spec.trainable != "paper" or spec.train_decoder_blocks is not None:
+            raise ValueError("a variant trains what the paper trains for it: no --trainable / --train-decoder-blocks")
+        self.spec = spec
+        if isinstance(pairwise, MonoFusionNet):
+            if pairwise.fusion != spec.fusion:
+                raise ValueError(f"--init holds fusion {pairwise.fusion!r}, not {spec.fusion!r}")
+            self.model = pairwise
+        else:
+            self.model = MonoFusionNet.from_pairwise(pairwise, monocular, spec.fusion)
+        self.model.requires_grad_(False)
+        for m in self.model.trainable_modules():
+            m.requires_grad_(True)
+        _freeze_unused_dpt_unit(self.model)
+
+    def export(self, path):  # the loss is PairwiseTask's (L_pair)
+        from ..checkpoints.mono3r import save_fusion
+
+        save_fusion(self.model, path)
+
+    def kind(self) -> str:
+        return f"mono3r ({self.model.variant_name})"
 
 
 def _freeze_unused_dpt_unit(net: PairwiseNet) -> None:
