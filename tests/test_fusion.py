@@ -154,3 +154,22 @@ def test_cli_trains_a_variant_and_refuses_fusion_outside_the_mono3r_stage(data, 
         cwd=REPO_ROOT,
     )
     assert bad.returncode != 0 and "--fusion applies to --stage mono3r only" in bad.stderr
+
+
+def test_reconstruct_loads_a_variant_file_by_path_and_names_it(branches, tmp_path):
+    import numpy as np
+    import PIL.Image
+
+    from mono3r.checkpoints.mono3r import save_fusion
+    from mono3r.multiview.reconstruct import reconstruct
+
+    pairwise, monocular = branches
+    net = MonoFusionNet.from_pairwise(pairwise, monocular, "decoder")
+    path = save_fusion(net, tmp_path / "v2.safetensors")
+    yy, xx = np.mgrid[0:64, 0:64]
+    for k in range(3):
+        img = np.stack([np.sin(xx / 9 + k) * 120 + 128, np.cos(yy / 7 - k) * 120 + 128, (xx + yy + 10 * k) % 255], -1)
+        PIL.Image.fromarray(img.astype(np.uint8)).save(tmp_path / f"im{k}.png")
+    scene = reconstruct(sorted(tmp_path.glob("im*.png")), checkpoint=path, size=64, iters=2, progress=False)
+    assert scene.info["model"].startswith("ablation variant") and len(scene.names) == 3
+    assert np.isfinite(scene.pts3d).all()
