@@ -17,9 +17,10 @@ varies differs:
 
 Then every row is scored in one ``mono3r eval --benchmark synthetic-heldout`` pass (resumable:
 finished sequences are kept) and ``docs/ablation.md`` is written: pose (mAA@30, RRA@15,
-RTA@15), depth AbsRel overall and on textureless / repetitive pixels, and training time. A row
-whose run folder already holds its final step is not retrained. The variants are
-``mono3r train --stage mono3r --fusion input|decoder`` (:mod:`mono3r.models.fusion`).
+RTA@15), point-cloud accuracy and completeness (means), depth AbsRel overall and on textureless /
+repetitive pixels, and training time. A row whose run folder already holds its final step is not
+retrained. The variants are ``mono3r train --stage mono3r --fusion input|decoder``
+(:mod:`mono3r.models.fusion`).
 """
 
 from __future__ import annotations
@@ -42,7 +43,8 @@ ROWS = {
     "Variant 1": ["--fusion", "input"],
     "Variant 2": ["--fusion", "decoder"],
 }
-COLUMNS = ["mAA@30", "RRA@15", "RTA@15", "absrel@all", "absrel@textureless", "absrel@repetitive"]
+COLUMNS = ["mAA@30", "RRA@15", "RTA@15", "acc_mean", "comp_mean"]
+COLUMNS += ["absrel@all", "absrel@textureless", "absrel@repetitive"]
 
 
 def _folder(row: str) -> str:
