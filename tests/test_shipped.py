@@ -134,6 +134,32 @@ def test_camera_errors_known_cases():
     assert 9.0 < e["rot_deg"][7] < 10.0 and np.delete(e["rot_deg"], 7).max() < 0.6
 
 
+def test_pair_relative_rotation_errors_from_exact_and_rotated_pointmaps():
+    from mono3r.eval.heldout import relative_rotation_errors
+    from mono3r.multiview.align import PairPredictions
+
+    rng = np.random.default_rng(3)
+    c2w = np.tile(np.eye(4), (3, 1, 1))
+    c2w[:, :3, :3] = Rotation.random(3, random_state=4).as_matrix()
+    c2w[:, :3, 3] = rng.normal(size=(3, 3))
+    world = rng.normal(size=(3, 5, 6, 3)) + [0, 0, 4]  # each view's points, world frame
+
+    def in_frame(pts, k):  # world points in camera k's frame
+        return (pts - c2w[k][:3, 3]) @ c2w[k][:3, :3]
+
+    edges = [(0, 1), (1, 0), (0, 2), (2, 0), (1, 2)]  # (1, 2) has no reverse: skipped
+    pts1 = np.stack([in_frame(world[i], i) for i, _ in edges])
+    pts2 = np.stack([in_frame(world[j], i) for i, j in edges])
+    twist = Rotation.from_euler("x", 20, degrees=True).as_matrix()
+    pts2[2] = pts2[2] @ twist.T  # pair (0, 2): view 2's points rotated by 20 deg in view 0's frame
+    t = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
+    conf = torch.ones(len(edges), 5, 6)
+    pred = PairPredictions(torch.tensor(edges), t(pts1), t(pts2), conf, conf)
+    err = relative_rotation_errors(pred, c2w)
+    assert err.shape == (4,)
+    assert np.abs(err[[0, 1, 3]]).max() < 1e-3 and err[2] == pytest.approx(20.0, abs=1e-3)
+
+
 def test_heldout_depth_metrics_by_hand():
     gt = np.full((4, 4), 2.0)
     gt[:2] = 4.0

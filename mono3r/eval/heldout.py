@@ -4,7 +4,10 @@ Scenes come from the ``eval`` seed range (:mod:`mono3r.data.splits`), never trai
 each scene's difficulty drawn from its seed as in training. Metrics:
 - monocular: depth AbsRel after a per-image least-squares scale and shift of the predicted
   depth, and IoU of the predicted invalid region with the true sky;
-- pairwise: per-pair depth AbsRel of view 1 (``pts1`` z) after per-view median scaling;
+- pairwise: per-pair depth AbsRel of view 1 (``pts1`` z) after per-view median scaling, and the
+  pair's relative rotation: the confidence-weighted Umeyama fit of view 2's own pointmap (``pts1``
+  of the pair ``(j, i)``) to its points in view 1's frame (``pts2`` of ``(i, j)``) is
+  ``R_{i<-j}``, compared with the truth's ``R_i^T R_j`` (camera-to-world rotations);
 - multi-view: RRA/RTA@τ and mAA@30 of the cameras after global alignment, complete graph.
 Depth maps are ``(H, W)``; ``valid`` is the ground truth's (False on sky).
 """
@@ -18,8 +21,10 @@ import torch
 
 from ..data.splits import EVAL
 from ..data.synthetic import SyntheticView, random_difficulty, render_scene
+from ..geometry.sim3 import umeyama
 from ..multiview import global_align, make_pairs, run_pairs
-from .metrics import median_scale, pose_metrics
+from ..multiview.align import PairPredictions
+from .metrics import median_scale, pose_metrics, rotation_angle_deg
 
 KINDS = ("indoor", "object", "outdoor")
 
@@ -85,14 +90,40 @@ def _images(views: list[SyntheticView]) -> torch.Tensor:
 
 @torch.no_grad()
 def evaluate_pairs(model, scenes: list[list[SyntheticView]]) -> dict:
-    """Every ordered pair of each scene: AbsRel of view 1's depth (median scaling)."""
-    vals = []
+    """Every ordered pair of each scene: AbsRel of view 1's depth (median scaling) and the error
+    of the pair's relative rotation (degrees: median, and the share within 15 degrees)."""
+    vals, rot = [], []
     for views in scenes:
         pairs = make_pairs(len(views), "complete")
         pred = run_pairs(model, _images(views), pairs, progress=False)
         for e, (i, _) in enumerate(pred.edges.tolist()):
             vals.append(median_scaled_absrel(pred.pts1[e, ..., 2].numpy(), views[i].depth, views[i].valid))
-    return {"absrel": float(np.mean(vals)), "pairs": len(vals)}
+        rot.extend(relative_rotation_errors(pred, np.stack([v.cam2world for v in views])))
+    rot = np.asarray(rot)
+    return {
+        "absrel": float(np.mean(vals)),
+        "pairs": len(vals),
+        "rel_rot_median_deg": float(np.median(rot)),
+        "rel_rot_within_15deg": float(np.mean(rot < 15)),
+    }
+
+
+def relative_rotation_errors(pred: PairPredictions, cam2world: np.ndarray) -> np.ndarray:
+    """Per pair ``(i, j)`` whose reverse ``(j, i)`` is also predicted: the angle (degrees) between
+    the predicted relative rotation ``R_{i<-j}`` (the confidence-weighted Umeyama fit of view j's
+    own pointmap, ``pts1`` of ``(j, i)``, to its points in view i's frame, ``pts2`` of ``(i, j)``)
+    and the truth's ``R_i^T R_j``. ``cam2world (V, 4, 4)``."""
+    index = {tuple(e): k for k, e in enumerate(pred.edges.tolist())}
+    out = []
+    for e, (i, j) in enumerate(pred.edges.tolist()):
+        r = index.get((j, i))
+        if r is None:
+            continue
+        w = (pred.conf1[r].reshape(-1) * pred.conf2[e].reshape(-1)).double()
+        fit = umeyama(pred.pts1[r].reshape(-1, 3).double(), pred.pts2[e].reshape(-1, 3).double(), w)
+        true = cam2world[i][:3, :3].T @ cam2world[j][:3, :3]
+        out.append(rotation_angle_deg(fit.R.numpy().T @ true))
+    return np.asarray(out)
 
 
 @torch.no_grad()

@@ -100,6 +100,11 @@ def pose_metrics(
     return out
 
 
+def rotation_angle_deg(r: np.ndarray) -> float:
+    """The angle of a rotation matrix ``(3, 3)``, degrees."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0))))
+
+
 def camera_errors(pred_c2w, gt_c2w) -> dict:
     """Per-camera errors after the best global alignment of the predicted cameras to the truth.
 
@@ -118,8 +123,7 @@ def camera_errors(pred_c2w, gt_c2w) -> dict:
     align = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
     rot = []
     for p, g in zip(pred, gt):
-        d = g[:3, :3].T @ align @ p[:3, :3]
-        rot.append(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1))))
+        rot.append(rotation_angle_deg(g[:3, :3].T @ align @ p[:3, :3]))
     s, R, t = align_sim3(pred[:, :3, 3], gt[:, :3, 3])
     centres = (s * (R @ pred[:, :3, 3].T)).T + t
     spread = np.sqrt(((gt[:, :3, 3] - gt[:, :3, 3].mean(0)) ** 2).sum(1).mean())
