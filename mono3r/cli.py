@@ -253,10 +253,14 @@ def _cmd_train(args) -> int:
         else:
             raise ValueError("--stage mono3r needs --pairwise CKPT and --monocular CKPT (or --init MONO3R)")
     res = (args.size, args.size)
+    if args.overlap[0] > args.overlap[1]:
+        raise ValueError(f"--overlap {args.overlap[0]} {args.overlap[1]}: LO must not exceed HI")
+    if args.dataset != "synthetic" and args.overlap != [0.1, 1.0]:
+        raise ValueError("--overlap selects pairs of synthetic data; the DUSt3R layouts bring their own pairs")
     sets, weights = [], []
     for root, w in _parse_data(args.data):
         if args.dataset == "synthetic":
-            sets.append(PairDataset(root, resolution=res, seed=args.seed))
+            sets.append(PairDataset(root, resolution=res, overlap_range=tuple(args.overlap), seed=args.seed))
         else:
             sets.append(dust3r_dataset(args.dataset, root, resolution=res, seed=args.seed))
         weights.append(w)
@@ -338,6 +342,13 @@ def _positive_float(text: str) -> float:
     v = _finite_float(text)
     if v <= 0:
         raise argparse.ArgumentTypeError(f"{text!r}: expected a positive number")
+    return v
+
+
+def _unit_float(text: str) -> float:
+    v = _finite_float(text)
+    if not 0 <= v <= 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number in [0, 1]")
     return v
 
 
@@ -572,6 +583,15 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--weight-decay", type=float, default=0.05, help="AdamW weight decay (not on norms/biases)")
     tr.add_argument("--epoch-size", type=_int_at_least(1), help="pairs per epoch over the mix (default: all)")
     tr.add_argument("--size", type=int, default=224, help="training crop (square, pixels)")
+    tr.add_argument(
+        "--overlap",
+        type=_unit_float,
+        nargs=2,
+        default=[0.1, 1.0],
+        metavar=("LO", "HI"),
+        help="synthetic data: pairs whose co-visible share of view 1 lies in [LO, HI] (e.g. 0.5 1 for narrow "
+        "baselines first)",
+    )
     tr.add_argument("--save-every", type=_int_at_least(1), default=200, help="steps between checkpoints")
     tr.add_argument("--log-every", type=_int_at_least(1), default=10, help="steps between log records")
     tr.add_argument("--time-budget", type=float, help="seconds; stop cleanly with a checkpoint when exceeded")

@@ -328,3 +328,16 @@ def test_torchrun_two_processes(data, tmp_path):
     assert (out / "model.safetensors").is_file() and (out / "curves.png").is_file()
     assert [json.loads(x)["step"] for x in (out / "log.jsonl").read_text().splitlines()] == [1, 2]
     assert parity_file("dust3r", "models", "tiny_dpt.pth").is_file()
+
+
+def test_overlap_range_selects_pairs_and_the_cli_checks_it(data, tmp_path, capsys):
+    from mono3r.cli import main
+
+    every = PairDataset(data, resolution=(32, 32), overlap_range=(0.0, 1.0))
+    narrow = PairDataset(data, resolution=(32, 32), overlap_range=(0.35, 1.0))
+    assert 0 < len(narrow.pairs) < len(every.pairs) and set(narrow.pairs) <= set(every.pairs)
+    args = ["train", "--stage", "pairwise", "--data", str(data), "--out", str(tmp_path / "r"), "--steps", "1"]
+    assert main(args + ["--overlap", "0.9", "0.1"]) == 2
+    assert "--overlap 0.9 0.1: LO must not exceed HI" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(args + ["--overlap", "0.5", "1.5"])  # argparse: not in [0, 1]
