@@ -134,8 +134,8 @@ def test_camera_errors_known_cases():
     assert 9.0 < e["rot_deg"][7] < 10.0 and np.delete(e["rot_deg"], 7).max() < 0.6
 
 
-def test_pair_relative_rotation_errors_from_exact_and_rotated_pointmaps():
-    from mono3r.eval.heldout import relative_rotation_errors
+def test_pair_relative_rotations_from_exact_and_rotated_pointmaps():
+    from mono3r.eval.heldout import relative_rotations
     from mono3r.multiview.align import PairPredictions
 
     rng = np.random.default_rng(3)
@@ -155,8 +155,11 @@ def test_pair_relative_rotation_errors_from_exact_and_rotated_pointmaps():
     t = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
     conf = torch.ones(len(edges), 5, 6)
     pred = PairPredictions(torch.tensor(edges), t(pts1), t(pts2), conf, conf)
-    err = relative_rotation_errors(pred, c2w)
-    assert err.shape == (4,)
+    rot = relative_rotations(pred, c2w)
+    assert rot.shape == (4, 3)
+    true = [np.degrees(Rotation.from_matrix(c2w[i][:3, :3].T @ c2w[j][:3, :3]).magnitude()) for i, j in edges[:4]]
+    assert np.allclose(rot[:, 0], true, atol=1e-3) and np.allclose(rot[[0, 1, 3], 1], rot[[0, 1, 3], 0], atol=1e-3)
+    err = rot[:, 2]
     assert np.abs(err[[0, 1, 3]]).max() < 1e-3 and err[2] == pytest.approx(20.0, abs=1e-3)
 
 

@@ -98,21 +98,25 @@ def evaluate_pairs(model, scenes: list[list[SyntheticView]]) -> dict:
         pred = run_pairs(model, _images(views), pairs, progress=False)
         for e, (i, _) in enumerate(pred.edges.tolist()):
             vals.append(median_scaled_absrel(pred.pts1[e, ..., 2].numpy(), views[i].depth, views[i].valid))
-        rot.extend(relative_rotation_errors(pred, np.stack([v.cam2world for v in views])))
-    rot = np.asarray(rot)
+        rot.append(relative_rotations(pred, np.stack([v.cam2world for v in views])))
+    rot = np.concatenate(rot)
+    wide = rot[:, 0] > 10
     return {
         "absrel": float(np.mean(vals)),
         "pairs": len(vals),
-        "rel_rot_median_deg": float(np.median(rot)),
-        "rel_rot_within_15deg": float(np.mean(rot < 15)),
+        "rel_rot_median_deg": float(np.median(rot[:, 2])),
+        "rel_rot_within_15deg": float(np.mean(rot[:, 2] < 15)),
+        # how much of a wide pair's rotation the network predicts (1: all of it; 0: none)
+        "rel_rot_pred_over_true_above_10deg": float(np.median(rot[wide, 1] / rot[wide, 0])) if wide.any() else None,
     }
 
 
-def relative_rotation_errors(pred: PairPredictions, cam2world: np.ndarray) -> np.ndarray:
-    """Per pair ``(i, j)`` whose reverse ``(j, i)`` is also predicted: the angle (degrees) between
-    the predicted relative rotation ``R_{i<-j}`` (the confidence-weighted Umeyama fit of view j's
-    own pointmap, ``pts1`` of ``(j, i)``, to its points in view i's frame, ``pts2`` of ``(i, j)``)
-    and the truth's ``R_i^T R_j``. ``cam2world (V, 4, 4)``."""
+def relative_rotations(pred: PairPredictions, cam2world: np.ndarray) -> np.ndarray:
+    """``(P, 3)`` degrees, per pair ``(i, j)`` whose reverse ``(j, i)`` is also predicted: the angle
+    of the true relative rotation ``R_i^T R_j``, the angle of the predicted one ``R_{i<-j}`` (the
+    confidence-weighted Umeyama fit of view j's own pointmap, ``pts1`` of ``(j, i)``, to its
+    points in view i's frame, ``pts2`` of ``(i, j)``), and the angle between the two.
+    ``cam2world (V, 4, 4)``."""
     index = {tuple(e): k for k, e in enumerate(pred.edges.tolist())}
     out = []
     for e, (i, j) in enumerate(pred.edges.tolist()):
@@ -121,9 +125,9 @@ def relative_rotation_errors(pred: PairPredictions, cam2world: np.ndarray) -> np
             continue
         w = (pred.conf1[r].reshape(-1) * pred.conf2[e].reshape(-1)).double()
         fit = umeyama(pred.pts1[r].reshape(-1, 3).double(), pred.pts2[e].reshape(-1, 3).double(), w)
-        true = cam2world[i][:3, :3].T @ cam2world[j][:3, :3]
-        out.append(rotation_angle_deg(fit.R.numpy().T @ true))
-    return np.asarray(out)
+        true, est = cam2world[i][:3, :3].T @ cam2world[j][:3, :3], fit.R.numpy()
+        out.append((rotation_angle_deg(true), rotation_angle_deg(est), rotation_angle_deg(est.T @ true)))
+    return np.asarray(out, dtype=np.float64).reshape(-1, 3)
 
 
 @torch.no_grad()
