@@ -84,7 +84,8 @@ def evaluate_monocular(model, scenes: list[list[SyntheticView]]) -> dict:
     }
 
 
-def _images(views: list[SyntheticView]) -> torch.Tensor:
+def network_images(views: list[SyntheticView]) -> torch.Tensor:
+    """The views' images as the networks take them: ``(V, 3, H, W)`` in ``[-1, 1]``."""
     return torch.stack([torch.from_numpy(v.image).permute(2, 0, 1).float() / 127.5 - 1 for v in views])
 
 
@@ -95,7 +96,7 @@ def evaluate_pairs(model, scenes: list[list[SyntheticView]]) -> dict:
     vals, rot = [], []
     for views in scenes:
         pairs = make_pairs(len(views), "complete")
-        pred = run_pairs(model, _images(views), pairs, progress=False)
+        pred = run_pairs(model, network_images(views), pairs, progress=False)
         for e, (i, _) in enumerate(pred.edges.tolist()):
             vals.append(median_scaled_absrel(pred.pts1[e, ..., 2].numpy(), views[i].depth, views[i].valid))
         rot.append(relative_rotations(pred, np.stack([v.cam2world for v in views])))
@@ -135,7 +136,7 @@ def evaluate_multiview(model, scenes: list[list[SyntheticView]], iters: int = 14
     """Cameras after global alignment of the complete graph: mean RRA/RTA@5/10/15 and mAA@30."""
     rows = []
     for views in scenes:
-        pred = run_pairs(model, _images(views), make_pairs(len(views), "complete"), progress=False)
+        pred = run_pairs(model, network_images(views), make_pairs(len(views), "complete"), progress=False)
         res = global_align(pred, n_views=len(views), iters=iters)
         rows.append(pose_metrics(res.cam2world.double().numpy(), np.stack([v.cam2world for v in views])))
     out = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
