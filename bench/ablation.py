@@ -14,6 +14,8 @@ varies differs:
 | Opt.2 | the refiner alone |
 | Variant 1 | no refiner: the mono pointmap as 3 more input channels; encoder, decoder, heads trained |
 | Variant 2 | no refiner: mono features fused at decoder blocks 0, L/3, 2L/3, L-1; decoder, heads trained |
+| DUSt3R (k=2) | no monocular branch: the last 2 decoder blocks + heads (the fair baseline of N=2) |
+| DUSt3R (all) | no monocular branch: the whole network (the control of Variant 1, which trains it all) |
 
 Then every row is scored in one ``mono3r eval --benchmark synthetic-heldout`` pass (resumable:
 finished sequences are kept) and ``docs/ablation.md`` is written: pose (mAA@30, RRA@15,
@@ -33,22 +35,26 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+# Each row's own arguments; the mono3r-stage rows also get --pairwise and --monocular, the
+# pairwise-stage (control) rows --init with the same pairwise checkpoint.
 ROWS = {
-    "N=1": ["--refine-iters", "1"],
-    "N=2": ["--refine-iters", "2"],
-    "N=3": ["--refine-iters", "3"],
-    "N=4": ["--refine-iters", "4"],
-    "Opt.1": ["--refine-iters", "2", "--trainable", "heads-refiner"],
-    "Opt.2": ["--refine-iters", "2", "--trainable", "refiner"],
-    "Variant 1": ["--fusion", "input"],
-    "Variant 2": ["--fusion", "decoder"],
+    "N=1": ["--stage", "mono3r", "--refine-iters", "1"],
+    "N=2": ["--stage", "mono3r", "--refine-iters", "2"],
+    "N=3": ["--stage", "mono3r", "--refine-iters", "3"],
+    "N=4": ["--stage", "mono3r", "--refine-iters", "4"],
+    "Opt.1": ["--stage", "mono3r", "--refine-iters", "2", "--trainable", "heads-refiner"],
+    "Opt.2": ["--stage", "mono3r", "--refine-iters", "2", "--trainable", "refiner"],
+    "Variant 1": ["--stage", "mono3r", "--fusion", "input"],
+    "Variant 2": ["--stage", "mono3r", "--fusion", "decoder"],
+    "DUSt3R (k=2)": ["--stage", "pairwise", "--train-decoder-blocks", "2"],
+    "DUSt3R (all)": ["--stage", "pairwise"],
 }
 COLUMNS = ["mAA@30", "RRA@15", "RTA@15", "acc_mean", "comp_mean"]
 COLUMNS += ["absrel@all", "absrel@textureless", "absrel@repetitive"]
 
 
 def _folder(row: str) -> str:
-    return row.replace("=", "").replace(".", "").replace(" ", "")
+    return "".join(c for c in row if c.isalnum())
 
 
 def _finished(run: Path, steps: int) -> bool:
@@ -87,10 +93,13 @@ def main(argv=None) -> int:
         if _finished(runs[r], a.steps):
             print(f"{r}: already trained ({runs[r]})")
             continue
-        cmd = [sys.executable, "-m", "mono3r.cli", "train", "--stage", "mono3r", "--pairwise", a.pairwise]
-        cmd += ["--monocular", a.monocular, "--out", str(runs[r]), "--steps", str(a.steps)]
+        cmd = [sys.executable, "-m", "mono3r.cli", "train", "--out", str(runs[r]), "--steps", str(a.steps)]
+        if "mono3r" in ROWS[r]:
+            cmd += ["--pairwise", a.pairwise, "--monocular", a.monocular, "--refiner-lr-mult", str(a.refiner_lr_mult)]
+        else:
+            cmd += ["--init", a.pairwise]
         cmd += ["--batch-size", str(a.batch_size), "--lr", str(a.lr), "--warmup", str(max(1, a.steps // 12))]
-        cmd += ["--refiner-lr-mult", str(a.refiner_lr_mult), "--save-every", "20", "--log-every", "5", "--quiet"]
+        cmd += ["--save-every", "20", "--log-every", "5", "--quiet"]
         for d in a.data:
             cmd += ["--data", d]
         print(f"{r}: training ({' '.join(ROWS[r])})", flush=True)
