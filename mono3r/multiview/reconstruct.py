@@ -30,9 +30,10 @@ def load_model(checkpoint, mono=None) -> PairwiseNet | Mono3R:
     from ..checkpoints import load_pairwise
     from ..checkpoints.mono3r import load_fusion
 
-    if _is_fusion_file(checkpoint, mono):
+    kind = _bundled_kind(checkpoint, mono)
+    if kind == "mono-fusion":
         return load_fusion(checkpoint)
-    if _is_mono3r_file(checkpoint, mono):
+    if kind == "mono3r":
         return Mono3R.load(checkpoint)
     if mono is not None:
         return Mono3R.from_checkpoints(pairwise=checkpoint, monocular=mono)
@@ -48,34 +49,28 @@ def trained_size(checkpoint) -> int:
     if detect_format(checkpoint) != "ours":
         return 512
     kind, config, _ = read_ours(checkpoint, prefix="\0")
-    cfg = config.get("pairwise", config) if kind in ("mono3r", "mono-fusion") else config
+    cfg = config.get("pairwise", config) if kind in _BUNDLED else config
     img = cfg.get("img_size", 512) if isinstance(cfg, dict) else 512
     return int(max(img) if isinstance(img, (list, tuple)) else img)
 
 
-def _is_mono3r_file(checkpoint, mono=None) -> bool:
-    """True for our Mono3R format (from the header); such a file brings its own monocular
-    branch, so a separate ``mono`` checkpoint is an error."""
+# Our file kinds that bring their own monocular branch, as named in the --mono error.
+_BUNDLED = {"mono3r": "a Mono3R checkpoint", "mono-fusion": "an ablation variant"}
+
+
+def _bundled_kind(checkpoint, mono=None) -> str | None:
+    """``"mono3r"`` or ``"mono-fusion"`` (one of the paper's ablation variants) for a file in our
+    format that brings its own monocular branch (from the header), else None; with such a file a
+    separate ``mono`` checkpoint is an error."""
     from ..checkpoints.dust3r import detect_format
     from ..checkpoints.state_dict import ours_kind
 
-    own = detect_format(checkpoint) == "ours" and ours_kind(checkpoint) == "mono3r"
-    if own and mono is not None:
-        raise ValueError(f"{checkpoint} is a Mono3R checkpoint with its own monocular branch; drop --mono")
-    return own
-
-
-def _is_fusion_file(checkpoint, mono=None) -> bool:
-    """True for one of the paper's ablation variants in our format (it brings its own monocular
-    branch, so a separate ``mono`` checkpoint is an error)."""
-    from ..checkpoints.dust3r import detect_format
-    from ..checkpoints.mono3r import FUSION_KIND
-    from ..checkpoints.state_dict import ours_kind
-
-    own = detect_format(checkpoint) == "ours" and ours_kind(checkpoint) == FUSION_KIND
-    if own and mono is not None:
-        raise ValueError(f"{checkpoint} is an ablation variant with its own monocular branch; drop --mono")
-    return own
+    kind = ours_kind(checkpoint) if detect_format(checkpoint) == "ours" else None
+    if kind not in _BUNDLED:
+        return None
+    if mono is not None:
+        raise ValueError(f"{checkpoint} is {_BUNDLED[kind]} with its own monocular branch; drop --mono")
+    return kind
 
 
 UNTRAINED_REFINER_MESSAGE = (
@@ -112,8 +107,8 @@ def staged_model(
     from ..checkpoints import load_monocular, load_pairwise
     from ..checkpoints.mono3r import load_fusion, load_mono3r_part
 
-    fused = _is_fusion_file(checkpoint, mono)
-    own = not fused and _is_mono3r_file(checkpoint, mono)
+    kind = _bundled_kind(checkpoint, mono)
+    fused, own = kind == "mono-fusion", kind == "mono3r"
 
     def prepare(module, winograd: bool = True):
         if isinstance(module, Refiner):  # all heads, no transformer: half precision only with half_heads
@@ -256,7 +251,7 @@ def reconstruct(
         if cpu and half is not None and not cpu_has_native(half):
             warnings.warn(_slow_half_message(half), stacklevel=2)
         model = staged_model(checkpoint, mono, half, half_heads, cpu=cpu, check_pairwise=check_size)
-        if _is_fusion_file(checkpoint):
+        if _bundled_kind(checkpoint) == "mono-fusion":
             model_name = f"ablation variant ({checkpoint}; monocular cues fused, no refiner)"
         elif model.load_monocular is None:
             model_name = f"pairwise only ({checkpoint})"

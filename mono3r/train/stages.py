@@ -25,7 +25,7 @@ from torch import nn
 
 from ..geometry.pointmaps import depth_to_points
 from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
-from ..models.fusion import MonoFusionNet
+from ..models.fusion import FUSIONS, MonoFusionNet
 from ..models.monocular import MoGeV1
 from ..models.pairwise import PairwiseConfig
 from .losses import moge_loss, mono3r_loss, pair_loss, refine_loss
@@ -62,7 +62,6 @@ MINI_MONOCULAR = dict(
     last_conv_size=1,
 )
 TRAINABLE = ("paper", "heads-refiner", "refiner")
-FUSION_CHOICES = ("refine", "input", "decoder")  # the paper's refinement, its Variant 1, its Variant 2
 STAGES = ("pairwise", "monocular", "mono3r")
 
 
@@ -124,7 +123,7 @@ class StageSpec:
     train_decoder_blocks: int | None = None  # None: the stage's default
     trainable: str = "paper"
     refine_iters: int = 2
-    fusion: str = "refine"  # mono3r stage: see FUSION_CHOICES
+    fusion: str = "refine"  # mono3r stage: the paper's refinement, or one of models.fusion.FUSIONS
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -244,8 +243,8 @@ class FusionTask(PairwiseTask):
     ``L_pair`` on what the paper trains for that variant (see ``trainable_modules``)."""
 
     def __init__(self, spec: StageSpec, pairwise: PairwiseNet | MonoFusionNet, monocular: MoGeV1 | None = None):
-        if spec.fusion not in ("input", "decoder"):
-            raise ValueError(f"fusion={spec.fusion!r}: FusionTask trains 'input' or 'decoder'")
+        if spec.fusion not in FUSIONS:
+            raise ValueError(f"fusion={spec.fusion!r}: FusionTask trains one of {FUSIONS}")
         if spec.trainable != "paper" or spec.train_decoder_blocks is not None:
             raise ValueError("a variant trains what the paper trains for it: no --trainable / --train-decoder-blocks")
         self.spec = spec
