@@ -172,8 +172,10 @@ def _cmd_eval(args) -> int:
         if b not in ("dust3r", "none"):
             baselines[b] = load_model(b)
             optimize_for_cpu_inference_(baselines[b])
-    # An eval folder is resumable on purpose (finished sequences are kept): locked, not swapped.
-    with folder_lock(args.out):
+    # An eval folder is resumable on purpose (finished sequences are kept): locked, not swapped;
+    # shards write disjoint sequence files, so each shard holds a lock of its own.
+    part = None if args.shard is None else f"shard-{args.shard[0]}-of-{args.shard[1]}"
+    with folder_lock(args.out, part):
         summary = evaluate(
             args.benchmark,
             args.root,
@@ -190,6 +192,7 @@ def _cmd_eval(args) -> int:
             max_sequences=args.max_sequences,
             progress=not args.quiet,
             pose=args.pose,
+            shard=args.shard,
         )
     print((Path(args.out) / "summary.md").read_text())
     print(f"total {summary['total_time_s']:.1f} s; per-sequence results in {args.out}")
@@ -391,6 +394,15 @@ def _int_at_least(lo: int):
     return parse
 
 
+def _shard(text: str) -> tuple[int, int]:
+    from .eval.runner import parse_shard
+
+    try:
+        return parse_shard(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mono3r", description="Mono3R: monocular cues for geometric 3D reconstruction")
     sub = p.add_subparsers(dest="command", required=True)
@@ -520,6 +532,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--iters", type=_int_at_least(1), default=14, help="global-alignment iterations (default 14)")
     ev.add_argument(
         "--limit", "--max-sequences", dest="max_sequences", type=_int_at_least(1), help="only the first K sequences"
+    )
+    ev.add_argument(
+        "--shard",
+        type=_shard,
+        metavar="I/N",
+        help="compute only sequences I, I+N, I+2N, ... (0 <= I < N), so N processes or machines sharing --out "
+        "split the benchmark; a last run without --shard writes the whole table from their files",
     )
     ev.add_argument("--pose", choices=["align", "pnp"], default="align", help="cameras from alignment or PnP")
     ev.add_argument("--quiet", action="store_true", help="no progress bars")

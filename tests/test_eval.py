@@ -329,3 +329,33 @@ def test_pnp_recovers_ground_truth_poses():
         c2w.append(v.cam2world)
     est = pnp_poses(np.stack(pts), np.stack(Ks))
     assert np.abs(est - np.stack(c2w)).max() < 1e-4
+
+
+def test_shards_split_the_sequences_and_the_last_run_only_summarizes(tmp_path):
+    from mono3r.checkpoints import load_pairwise
+    from mono3r.cli import main as cli_main
+    from mono3r.eval.benchmarks import write_tnt
+    from mono3r.eval.runner import evaluate, parse_shard
+
+    for k, scene in enumerate(("Barn", "Family", "Ignatius")):
+        write_tnt(_views(48, 64, intrinsics(48, 64, 70), seed=k + 2), tmp_path / "tnt", scene)
+    model = load_pairwise(parity_file("dust3r", "models", "tiny_linear.pth"))
+    kw = dict(n_frames=3, size=64, iters=2, progress=False, name="mini")
+    out = tmp_path / "out" / "mini"
+    first = evaluate("tnt", tmp_path / "tnt", model, tmp_path / "out", shard=(0, 2), **kw)
+    assert sorted(p.stem for p in out.glob("*.json")) == ["Barn", "Ignatius"]  # sequences 0 and 2
+    assert first["rows"]["mini"]["sequences"] == 2  # the summary covers what is there so far
+    evaluate("tnt", tmp_path / "tnt", model, tmp_path / "out", shard=(1, 2), **kw)
+    stamps = {p.stem: p.stat().st_mtime_ns for p in out.glob("*.json")}
+    assert sorted(stamps) == ["Barn", "Family", "Ignatius"]
+    whole = evaluate("tnt", tmp_path / "tnt", model, tmp_path / "out", **kw)
+    assert whole["rows"]["mini"]["sequences"] == 3
+    assert {p.stem: p.stat().st_mtime_ns for p in out.glob("*.json")} == stamps  # nothing recomputed
+    assert parse_shard("1/3") == (1, 3)
+    for bad in ("2/2", "1", "a/b", "0/0", "-1/2"):
+        with pytest.raises(ValueError, match="expected I/N"):
+            parse_shard(bad)
+    with pytest.raises(ValueError, match="shard="):
+        evaluate("tnt", tmp_path / "tnt", model, tmp_path / "out", shard=(3, 2), **kw)
+    with pytest.raises(SystemExit):
+        cli_main(["eval", "--benchmark", "tnt", "--root", str(tmp_path / "tnt"), "--out", "x", "--shard", "2/2"])

@@ -158,6 +158,18 @@ def sparse_pointcloud_metrics(c2w, registered, points, gt: list[dict]) -> dict:
     }
 
 
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"I/N"`` -> ``(I, N)``, the share ``evaluate(shard=...)`` computes; ``0 <= I < N``."""
+    i, sep, n = text.partition("/")
+    try:
+        shard = (int(i), int(n))
+    except ValueError:
+        shard = None
+    if not sep or shard is None or not (shard[1] >= 1 and 0 <= shard[0] < shard[1]):
+        raise ValueError(f"{text!r}: expected I/N with 0 <= I < N, e.g. 0/2 and 1/2")
+    return shard
+
+
 def evaluate(
     benchmark: str,
     root,
@@ -176,6 +188,7 @@ def evaluate(
     name: str | None = None,
     baselines: dict | None = None,
     classical: tuple[str, ...] = (),
+    shard: tuple[int, int] | None = None,
 ) -> dict:
     """Evaluate ``model`` (Mono3R or a pairwise net) on a benchmark; returns the summary.
 
@@ -184,7 +197,12 @@ def evaluate(
     (refinement off)``, or ``dust3r`` under the default name); every model of ``baselines``
     (``{name: model}``, e.g. a separately trained DUSt3R-mini); and ``classical`` methods
     (``"colmap"``). The Δ row is ``model`` minus the first of ``baselines``, else minus the
-    refinement-off row."""
+    refinement-off row.
+
+    ``shard=(i, n)`` computes only the sequences whose index is ``i`` modulo ``n``, so ``n``
+    processes or machines writing to one ``out`` split a benchmark; each summary covers the
+    results present so far, and a last run without ``shard`` (nothing left to compute) gives
+    the whole table."""
     if benchmark not in LOADERS:
         raise ValueError(f"unknown benchmark {benchmark!r}: expected one of {sorted(LOADERS)}")
     out = Path(out)
@@ -194,6 +212,10 @@ def evaluate(
         kwargs.setdefault("n_frames", n_frames)
         kwargs.setdefault("n_sequences", max_sequences)
     sequences = LOADERS[benchmark](root, **kwargs)[:max_sequences]
+    if shard is not None:
+        index, count = shard
+        if not (count >= 1 and 0 <= index < count):
+            raise ValueError(f"shard={shard!r}: expected (i, n) with n >= 1 and 0 <= i < n")
     methods = {}
     main = name or ("mono3r" if isinstance(model, Mono3R) else "dust3r")
     methods[main] = model
@@ -224,7 +246,8 @@ def evaluate(
 
     digests = {m: digest(net) for m, net in methods.items()}
     seq_files = [seq.name.replace("/", "__") for seq in sequences]
-    for seq in tqdm(sequences, desc=f"eval {benchmark}", disable=not progress, unit="seq"):
+    mine = sequences if shard is None else sequences[shard[0] :: shard[1]]
+    for seq in tqdm(mine, desc=f"eval {benchmark}", disable=not progress, unit="seq"):
         safe = seq.name.replace("/", "__")
         todo = {m: net for m, net in methods.items() if not _result_is_current(out, m, safe, digests[m])}
         if not todo:

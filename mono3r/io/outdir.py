@@ -56,12 +56,13 @@ def check_out(out, overwrite: bool = False) -> Path:
 
 
 @contextlib.contextmanager
-def folder_lock(out) -> Iterator[Path]:
+def folder_lock(out, part: str | None = None) -> Iterator[Path]:
     """Hold ``.NAME.lock`` beside ``out`` for the duration; refuse if a live process holds it
-    (a lock whose process is gone is taken over)."""
+    (a lock whose process is gone is taken over). ``part`` names a share of the work that may
+    run beside the others (``.NAME.PART.lock``), e.g. one shard of an evaluation."""
     out = Path(out).absolute()
     out.parent.mkdir(parents=True, exist_ok=True)
-    lock = out.parent / f".{out.name}.lock"
+    lock = out.parent / (f".{out.name}.lock" if part is None else f".{out.name}.{part}.lock")
     for attempt in range(2):
         try:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
