@@ -16,12 +16,17 @@ varies differs:
 | Variant 2 | no refiner: mono features fused at decoder blocks 0, L/3, 2L/3, L-1; decoder, heads trained |
 | DUSt3R (k=2) | no monocular branch: the last 2 decoder blocks + heads (the fair baseline of N=2) |
 | DUSt3R (all) | no monocular branch: the whole network (the control of Variant 1, which trains it all) |
+| N=2 (hard mix) | the data mix: N=2 trained on ``--data`` plus the ``--hard-data`` sets (e.g. scenes made with \
+``mono3r synth --texture-mix textureless`` and ``repetitive``) |
+| DUSt3R (k=2, hard mix) | the fair control of N=2 (hard mix): DUSt3R (k=2) on the same data |
 
 Then every row is scored in one ``mono3r eval --benchmark synthetic-heldout`` pass (resumable:
 finished sequences are kept) and ``docs/ablation.md`` is written: pose (mAA@30, RRA@15,
 RTA@15), point-cloud accuracy and completeness (means), depth AbsRel overall and on textureless /
 repetitive pixels, and training time. A row whose run folder already holds its final step is not
-retrained. The variants are ``mono3r train --stage mono3r --fusion input|decoder``
+retrained. ``--shard I/N`` scores only every N-th sequence (see ``mono3r eval --shard``) and
+writes no table, so N processes share the scoring; a last run without it writes the table. The
+variants are ``mono3r train --stage mono3r --fusion input|decoder``
 (:mod:`mono3r.models.fusion`).
 """
 
@@ -48,7 +53,10 @@ ROWS = {
     "Variant 2": ["--stage", "mono3r", "--fusion", "decoder"],
     "DUSt3R (k=2)": ["--stage", "pairwise", "--train-decoder-blocks", "2"],
     "DUSt3R (all)": ["--stage", "pairwise"],
+    "N=2 (hard mix)": ["--stage", "mono3r", "--refine-iters", "2"],
+    "DUSt3R (k=2, hard mix)": ["--stage", "pairwise", "--train-decoder-blocks", "2"],
 }
+HARD_MIX_ROWS = ("N=2 (hard mix)", "DUSt3R (k=2, hard mix)")
 COLUMNS = ["mAA@30", "RRA@15", "RTA@15", "acc_mean", "comp_mean"]
 COLUMNS += ["absrel@all", "absrel@textureless", "absrel@repetitive"]
 
@@ -74,12 +82,16 @@ def main(argv=None) -> int:
     p.add_argument("--pairwise", required=True, help="the trained pairwise checkpoint every row starts from")
     p.add_argument("--monocular", required=True, help="the trained (frozen) monocular checkpoint")
     p.add_argument("--data", action="append", required=True, help="training data (repeatable, DIR[:WEIGHT])")
+    p.add_argument(
+        "--hard-data", action="append", default=[], help="more data for the hard-mix rows (repeatable, DIR[:WEIGHT])"
+    )
     p.add_argument("--steps", type=int, default=120, help="optimizer steps per row (default 120)")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--refiner-lr-mult", type=float, default=1.0)
     p.add_argument("--limit", type=int, default=12, help="held-out sequences scored (default 12 of 36)")
     p.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated rows of {', '.join(ROWS)}")
+    p.add_argument("--shard", metavar="I/N", help="score only sequences I, I+N, ... and write no table")
     p.add_argument("--out", default=str(REPO / "runs" / "ablation"))
     p.add_argument("--doc", default=str(REPO / "docs" / "ablation.md"))
     a = p.parse_args(argv)
@@ -87,6 +99,8 @@ def main(argv=None) -> int:
     unknown = [r for r in rows if r not in ROWS]
     if unknown:
         p.error(f"--rows: unknown {unknown}; expected some of {list(ROWS)}")
+    if any(r in HARD_MIX_ROWS for r in rows) and not a.hard_data:
+        p.error(f"--rows: {' and '.join(HARD_MIX_ROWS)} need --hard-data")
     out = Path(a.out)
     runs = {r: out / _folder(r) for r in rows}
     for r in rows:
@@ -100,7 +114,7 @@ def main(argv=None) -> int:
             cmd += ["--init", a.pairwise]
         cmd += ["--batch-size", str(a.batch_size), "--lr", str(a.lr), "--warmup", str(max(1, a.steps // 12))]
         cmd += ["--save-every", "20", "--log-every", "5", "--quiet"]
-        for d in a.data:
+        for d in a.data + (a.hard_data if r in HARD_MIX_ROWS else []):
             cmd += ["--data", d]
         print(f"{r}: training ({' '.join(ROWS[r])})", flush=True)
         subprocess.run(cmd + ROWS[r], check=True)
@@ -110,9 +124,11 @@ def main(argv=None) -> int:
     cmd += ["--checkpoint", str(runs[first] / "model.safetensors"), "--out", str(ev), "--limit", str(a.limit)]
     for r in rest:
         cmd += ["--baseline", str(runs[r] / "model.safetensors")]
-    cmd += ["--baseline", "none"]
+    cmd += ["--baseline", "none"] + (["--shard", a.shard] if a.shard else [])
     print("scoring every row on the held-out benchmark", flush=True)
     subprocess.run(cmd, check=True)
+    if a.shard:
+        return 0
     with open(ev / "summary.csv") as f:
         table = {row["method"]: row for row in csv.DictReader(f)}
     lines = [

@@ -135,6 +135,11 @@ def _cmd_synth(args) -> int:
     from .io.outdir import check_out, output_folder
 
     check_seeds(args.split, args.seed, args.scenes)
+    if args.texture_mix is not None:
+        from .data.synthetic import TEXTURE_MIXES
+
+        if args.texture_mix not in TEXTURE_MIXES:
+            raise ValueError(f"--texture-mix {args.texture_mix!r}: expected one of {', '.join(TEXTURE_MIXES)}")
     check_out(args.out, args.overwrite)
     t0 = time.perf_counter()
     with output_folder(args.out, args.overwrite) as tmp:
@@ -147,6 +152,7 @@ def _cmd_synth(args) -> int:
             size=(args.height, args.width),
             progress=not args.quiet,
             vary_difficulty=args.vary_difficulty,
+            texture_mix=args.texture_mix,
         )
         index = Path(args.out) / index.relative_to(tmp)
     dt = time.perf_counter() - t0
@@ -498,6 +504,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     syn.add_argument(
         "--vary-difficulty", action="store_true", help="draw each scene's texture mix, lighting etc. from its seed"
+    )
+    syn.add_argument(
+        "--texture-mix",
+        metavar="NAME",
+        help="every scene's mix of surface textures: balanced, textureless, repetitive or rich (a hard-surface "
+        "training set, e.g.); lighting etc. as --vary-difficulty draws them or default",
     )
     syn.add_argument("--height", type=int, default=224, help="image height in pixels (default 224)")
     syn.add_argument("--width", type=int, default=224, help="image width in pixels (default 224)")

@@ -107,3 +107,24 @@ def test_synth_cli(tmp_path, capsys):
     )
     assert (tmp_path / "index.json").is_file() and (tmp_path / "scene_000000" / "depth" / "000001.png").is_file()
     assert "frames/s" in capsys.readouterr().out
+
+
+def test_synth_texture_mix_makes_a_hard_surface_set(tmp_path, capsys):
+    from mono3r.cli import main
+    from mono3r.data.dataset import load_view
+
+    def share(root, cls):
+        labels = np.concatenate(
+            [load_view(root / "scene_000000", k)["labels"].ravel() for k in range(2)]
+            + [load_view(root / "scene_000001", k)["labels"].ravel() for k in range(2)]
+        )
+        return (labels == cls).mean()
+
+    common = ["--scenes", "2", "--views", "2", "--kind", "indoor", "--height", "32", "--width", "48", "--quiet"]
+    assert main(["synth", "--out", str(tmp_path / "plain"), *common]) == 0
+    assert main(["synth", "--out", str(tmp_path / "hard"), "--texture-mix", "textureless", *common]) == 0
+    # class 3 = textureless: the mix puts 0.6 of the surfaces there, the default 0.15
+    assert share(tmp_path / "hard", 3) > share(tmp_path / "plain", 3) + 0.2
+    assert main(["synth", "--out", str(tmp_path / "bad"), "--texture-mix", "smooth", *common]) == 2
+    assert "--texture-mix 'smooth': expected one of balanced, textureless" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

@@ -63,12 +63,18 @@ def write_dataset(
     size=(224, 224),
     progress: bool = True,
     vary_difficulty: bool = False,
+    texture_mix: str | None = None,
 ) -> Path:
     """Render and write ``scenes`` scenes of ``views`` views each (seeds ``seed .. seed +
     scenes - 1``); returns the index path. ``kind="mixed"`` cycles indoor / object / outdoor;
     ``vary_difficulty`` draws each scene's difficulty from its seed
-    (:func:`~mono3r.data.synthetic.random_difficulty`) instead of the default mix."""
-    from .synthetic import random_difficulty
+    (:func:`~mono3r.data.synthetic.random_difficulty`) instead of the default mix;
+    ``texture_mix`` (a name of :data:`~mono3r.data.synthetic.TEXTURE_MIXES`, e.g.
+    ``"textureless"``) fixes every scene's texture mix, the rest drawn or default as before."""
+    from .synthetic import TEXTURE_MIXES, Difficulty, random_difficulty
+
+    if texture_mix is not None and texture_mix not in TEXTURE_MIXES:
+        raise ValueError(f"texture_mix={texture_mix!r}: expected one of {sorted(TEXTURE_MIXES)}")
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -78,6 +84,9 @@ def write_dataset(
         k = kinds[s % len(kinds)]
         name = f"scene_{s:06d}"
         diff = random_difficulty(seed + s) if vary_difficulty else None
+        if texture_mix is not None:
+            diff = diff or Difficulty()
+            diff.texture_mix = dict(TEXTURE_MIXES[texture_mix])
         vs = render_scene(k, n_views=views, size=size, seed=seed + s, difficulty=diff)
         write_scene(vs, out / name)
         index["scenes"].append({"name": name, "kind": k, "seed": seed + s, "views": views})
