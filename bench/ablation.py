@@ -18,7 +18,7 @@ varies differs:
 | DUSt3R (all) | no monocular branch: the whole network (the control of Variant 1, which trains it all) |
 | N=2 (hard mix) | the data mix: N=2 trained on ``--data`` plus the ``--hard-data`` sets (e.g. scenes made with \
 ``mono3r synth --texture-mix textureless`` and ``repetitive``) |
-| DUSt3R (k=2, hard mix) | the fair control of N=2 (hard mix): DUSt3R (k=2) on the same data |
+| DUSt3R hard mix (k=2) | the fair control of N=2 (hard mix): DUSt3R (k=2) on the same data |
 
 Then every row is scored in one ``mono3r eval --benchmark synthetic-heldout`` pass (resumable:
 finished sequences are kept) and ``docs/ablation.md`` is written: pose (mAA@30, RRA@15,
@@ -54,9 +54,9 @@ ROWS = {
     "DUSt3R (k=2)": ["--stage", "pairwise", "--train-decoder-blocks", "2"],
     "DUSt3R (all)": ["--stage", "pairwise"],
     "N=2 (hard mix)": ["--stage", "mono3r", "--refine-iters", "2"],
-    "DUSt3R (k=2, hard mix)": ["--stage", "pairwise", "--train-decoder-blocks", "2"],
+    "DUSt3R hard mix (k=2)": ["--stage", "pairwise", "--train-decoder-blocks", "2"],
 }
-HARD_MIX_ROWS = ("N=2 (hard mix)", "DUSt3R (k=2, hard mix)")
+HARD_MIX_ROWS = ("N=2 (hard mix)", "DUSt3R hard mix (k=2)")
 COLUMNS = ["mAA@30", "RRA@15", "RTA@15", "acc_mean", "comp_mean"]
 COLUMNS += ["absrel@all", "absrel@textureless", "absrel@repetitive"]
 
