@@ -56,6 +56,16 @@ ROWS = {
     "N=2 (hard mix)": ["--stage", "mono3r", "--refine-iters", "2"],
     "DUSt3R hard mix (k=2)": ["--stage", "pairwise", "--train-decoder-blocks", "2"],
 }
+# Each row's fair control where one was trained alike (same parts, data and budget), without
+# the monocular branch: the table's second part gives the row's change against it.
+CONTROLS = {
+    "N=1": "DUSt3R (k=2)",
+    "N=2": "DUSt3R (k=2)",
+    "N=3": "DUSt3R (k=2)",
+    "N=4": "DUSt3R (k=2)",
+    "Variant 1": "DUSt3R (all)",
+    "N=2 (hard mix)": "DUSt3R hard mix (k=2)",
+}
 HARD_MIX_ROWS = ("N=2 (hard mix)", "DUSt3R hard mix (k=2)")
 COLUMNS = ["mAA@30", "RRA@15", "RTA@15", "acc_mean", "comp_mean"]
 COLUMNS += ["absrel@all", "absrel@textureless", "absrel@repetitive"]
@@ -146,6 +156,21 @@ def main(argv=None) -> int:
         lines.append(
             f"| {r} | " + " | ".join(f"{float(vals[c]):.3f}" for c in COLUMNS) + f" | {_train_time(runs[r]) / 60:.1f} |"
         )
+    paired = [r for r in rows if CONTROLS.get(r) in rows]
+    if paired:
+        lines += [
+            "",
+            "Against the fair control (the same parts trained on the same data for the same budget, without the "
+            "monocular branch); depth error in % (negative: the monocular cues help), mAA@30 in points:",
+            "",
+            "| row | control | AbsRel all | textureless | repetitive | mAA@30 |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for r in paired:
+            v, c = table[str(runs[r] / "model.safetensors")], table[str(runs[CONTROLS[r]] / "model.safetensors")]
+            rel = [(float(v[k]) / float(c[k]) - 1) * 100 for k in COLUMNS[5:]]
+            d_maa = float(v["mAA@30"]) - float(c["mAA@30"])
+            lines.append(f"| {r} | {CONTROLS[r]} | " + " | ".join(f"{x:+.1f} %" for x in rel) + f" | {d_maa:+.3f} |")
     Path(a.doc).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
