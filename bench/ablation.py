@@ -147,6 +147,15 @@ def main(argv=None) -> int:
         f"Every row: {a.steps} steps x {a.batch_size} pairs from the same pairwise and monocular checkpoints, "
         f"lr {a.lr:g} (refiner x{a.refiner_lr_mult:g}); scored on the first {a.limit} sequences of "
         "`synthetic-heldout`. Regenerate with `python bench/ablation.py` (see its docstring).",
+        *(
+            [
+                "The hard-mix rows train on the same data plus "
+                + ", ".join(f"`{Path(d.rpartition(':')[0] or d).name}`" for d in a.hard_data)
+                + " (more scenes dominated by textureless or repetitive surfaces), with the same budget."
+            ]
+            if any(r in HARD_MIX_ROWS for r in rows)
+            else []
+        ),
         "",
         "| row | " + " | ".join(COLUMNS) + " | train min |",
         "| --- | " + " | ".join("---" for _ in COLUMNS) + " | --- |",
