@@ -16,6 +16,7 @@ varies differs:
 | Variant 2 | no refiner: mono features fused at decoder blocks 0, L/3, 2L/3, L-1; decoder, heads trained |
 | DUSt3R (k=2) | no monocular branch: the last 2 decoder blocks + heads (the fair baseline of N=2) |
 | DUSt3R (all) | no monocular branch: the whole network (the control of Variant 1, which trains it all) |
+| N=2 (wide refiner) | capacity: N=2, the refiner's condition, point and head widths x2 (``--refiner-width 2``) |
 | N=2 (hard mix) | the data mix: N=2 trained on ``--data`` plus the ``--hard-data`` sets (e.g. scenes made with \
 ``mono3r synth --texture-mix textureless`` and ``repetitive``) |
 | DUSt3R hard mix (k=2) | the fair control of N=2 (hard mix): DUSt3R (k=2) on the same data |
@@ -53,6 +54,7 @@ ROWS = {
     "Variant 2": ["--stage", "mono3r", "--fusion", "decoder"],
     "DUSt3R (k=2)": ["--stage", "pairwise", "--train-decoder-blocks", "2"],
     "DUSt3R (all)": ["--stage", "pairwise"],
+    "N=2 (wide refiner)": ["--stage", "mono3r", "--refine-iters", "2", "--refiner-width", "2"],
     "N=2 (hard mix)": ["--stage", "mono3r", "--refine-iters", "2"],
     "DUSt3R hard mix (k=2)": ["--stage", "pairwise", "--train-decoder-blocks", "2"],
 }
@@ -63,6 +65,7 @@ CONTROLS = {
     "N=2": "DUSt3R (k=2)",
     "N=3": "DUSt3R (k=2)",
     "N=4": "DUSt3R (k=2)",
+    "N=2 (wide refiner)": "DUSt3R (k=2)",
     "Variant 1": "DUSt3R (all)",
     "N=2 (hard mix)": "DUSt3R hard mix (k=2)",
 }

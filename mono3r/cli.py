@@ -237,6 +237,7 @@ def _cmd_train(args) -> int:
         trainable=args.trainable,
         refine_iters=args.refine_iters,
         fusion=args.fusion,
+        refiner_width=args.refiner_width,
     )
     if args.stage == "pairwise":
         task = PairwiseTask(spec, load_pairwise(args.init) if args.init else None)
@@ -580,6 +581,13 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--pairwise", help="mono3r stage: trained pairwise checkpoint (DPT head)")
     tr.add_argument("--monocular", help="mono3r stage: trained MoGe checkpoint (frozen)")
     tr.add_argument("--refine-iters", type=_int_at_least(1), default=2, help="mono3r: refinement iterations N")
+    tr.add_argument(
+        "--refiner-width",
+        type=_positive_float,
+        default=1.0,
+        help="mono3r: a new refiner's condition-encoder, point-encoder and head widths as a multiple of the "
+        "defaults (96, 64, 128), for capacity ablations",
+    )
     tr.add_argument(
         "--train-decoder-blocks",
         type=_int_at_least(0),

@@ -341,3 +341,29 @@ def test_overlap_range_selects_pairs_and_the_cli_checks_it(data, tmp_path, capsy
     assert "--overlap 0.9 0.1: LO must not exceed HI" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(args + ["--overlap", "0.5", "1.5"])  # argparse: not in [0, 1]
+
+
+def test_refiner_width_sizes_a_new_refiner_that_round_trips(data, tmp_path):
+    from mono3r.checkpoints.mono3r import load_mono3r
+    from mono3r.models.refine import RefinerConfig
+
+    base = RefinerConfig()
+    task = _mono3r_task(refiner_width=2.0)
+    cfg = task.model.refiner.cfg
+    assert (cfg.cond_dim, cfg.point_dim, cfg.head_dim) == (2 * base.cond_dim, 2 * base.point_dim, 2 * base.head_dim)
+    assert cfg.mono_dim == _mono3r_task().model.refiner.cfg.mono_dim  # the GRU width is the features' width
+    train(task, _pairs(data), _cfg(tmp_path, 1), resume=False, progress=False)
+    task.export(tmp_path / "m.safetensors")
+    back = load_mono3r(tmp_path / "m.safetensors")
+    assert back.refiner.cfg.to_dict() == cfg.to_dict()
+    ref = task.model.refiner.state_dict()
+    assert all(torch.equal(v, ref[k]) for k, v in back.refiner.state_dict().items())
+    assert StageSpec("mono3r").to_dict() == StageSpec("mono3r", refiner_width=1.0).to_dict()  # old states resume
+    with pytest.raises(ValueError, match="--refiner-width"):
+        ck = tiny_checkpoints()
+        Mono3RTask(
+            StageSpec("mono3r", refiner_width=2.0),
+            load_pairwise(ck["pairwise"]),
+            load_monocular(ck["monocular"]),
+            refiner=task.model.refiner,
+        )

@@ -124,11 +124,15 @@ class StageSpec:
     trainable: str = "paper"
     refine_iters: int = 2
     fusion: str = "refine"  # mono3r stage: the paper's refinement, or one of models.fusion.FUSIONS
+    refiner_width: float = 1.0  # mono3r stage: a new refiner's condition / point / head widths x this
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
-        if d["fusion"] == "refine":  # states written before the variants existed stay resumable
+        # states written before these fields existed stay resumable
+        if d["fusion"] == "refine":
             del d["fusion"]
+        if d["refiner_width"] == 1.0:
+            del d["refiner_width"]
         return d
 
 
@@ -205,9 +209,23 @@ class Mono3RTask(Task):
     def __init__(self, spec: StageSpec, pairwise: PairwiseNet, monocular: MoGeV1, refiner: Refiner | None = None):
         self.spec = spec
         mono_dim = Mono3R.mono_feature_dim(monocular)
-        refiner = refiner or Refiner(
-            RefinerConfig(pair_dim=pairwise.cfg.dpt_last_dim, mono_dim=mono_dim, iters=spec.refine_iters)
-        )
+        if refiner is not None and spec.refiner_width != 1.0:
+            raise ValueError("refiner_width (--refiner-width) sizes a new refiner; the given one keeps its own widths")
+        if refiner is None:
+            w, base = spec.refiner_width, RefinerConfig()
+            if not w > 0:
+                raise ValueError(f"refiner_width={w!r}: expected a positive multiple of the default widths")
+            refiner = Refiner(
+                RefinerConfig(
+                    pair_dim=pairwise.cfg.dpt_last_dim,
+                    mono_dim=mono_dim,
+                    iters=spec.refine_iters,
+                    # the GRU's hidden width stays the monocular feature width, as the paper has it
+                    cond_dim=max(1, round(base.cond_dim * w)),
+                    point_dim=max(1, round(base.point_dim * w)),
+                    head_dim=max(1, round(base.head_dim * w)),
+                )
+            )
         refiner.cfg.iters = spec.refine_iters
         self.model = Mono3R(pairwise, monocular, refiner)
         if spec.trainable not in TRAINABLE:
