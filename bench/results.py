@@ -28,7 +28,7 @@ import torch
 from mono3r.checkpoints.state_dict import atomic_write
 from mono3r.eval.benchmarks import load_synthetic_heldout
 from mono3r.eval.metrics import REGION_CLASSES, median_scale
-from mono3r.eval.runner import REGIONS, evaluate, parse_shard, prepare_frame
+from mono3r.eval.runner import REGIONS, evaluate, parse_shard, prepare_frame, sequence_metrics
 from mono3r.io.export import colormap
 from mono3r.models.cpu_inference import optimize_for_cpu_inference_
 from mono3r.multiview import global_align, make_pairs, run_pairs
@@ -69,6 +69,38 @@ def bar_chart(rows: dict, methods: list[str], path: Path, size=(900, 420)) -> No
         (left, h - 24), "depth AbsRel after per-view median scaling, by surface class (lower is better)", fill="black"
     )
     atomic_write(path, lambda t: img.save(t, format="PNG"))
+
+
+# Sequence groups of synthetic-heldout by name ("07-object-mixed"): every indoor sequence is
+# dominated by textureless or repetitive surfaces, so the indoor rows are the paper's hard case.
+GROUPS = {
+    "indoor, textureless": ("-indoor-textureless",),
+    "indoor, repetitive": ("-indoor-repetitive",),
+    "indoor (all)": ("-indoor-",),
+    "object": ("-object-",),
+    "outdoor": ("-outdoor-",),
+}
+GROUP_COLUMNS = ["mAA@30", "RRA@15", "RTA@15", "registered", "absrel@all", "absrel@textureless", "absrel@repetitive"]
+
+
+def group_table(out: Path, methods: list[str], stems: list[str]) -> list[str]:
+    """Markdown rows: each method's mean metrics over each sequence group."""
+    lines = ["| Group | sequences | Method | " + " | ".join(GROUP_COLUMNS) + " |", "|---|---|---|" + "---|" * 7]
+    for group, keys in GROUPS.items():
+        members = [n for n in stems if any(k in n for k in keys)]
+        for m in methods:
+            per = list(sequence_metrics(out, m, members).values())
+            if not per:
+                continue
+            vals = [
+                np.nanmean([p.get(c, np.nan) for p in per])
+                if any(np.isfinite(p.get(c, np.nan)) for p in per)
+                else np.nan
+                for c in GROUP_COLUMNS
+            ]
+            cells = ["–" if not np.isfinite(v) else f"{v:.3f}" for v in vals]
+            lines.append(f"| {group} | {len(per)} | {m} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _outline(labels: np.ndarray) -> np.ndarray:
@@ -181,6 +213,10 @@ def main() -> int:
             continue
         f = (lambda v: f"{float(v):+.4f}") if m == "Δ" else (lambda v: f"{float(v):.4f}")
         lines.append(f"| {m} | " + " | ".join(f(r[f"absrel@{k}"]) for k in REGIONS) + " |")
+    stems = [q.name.replace("/", "__") for q in load_synthetic_heldout(n_frames=10, n_sequences=a.limit)]
+    by_group = group_table(Path(a.out), methods, stems)
+    indoor = {m: list(sequence_metrics(a.out, m, [n for n in stems if "-indoor-" in n]).values()) for m in methods}
+    maa_in = {m: np.mean([p["mAA@30"] for p in v]) for m, v in indoor.items() if v}
     rel = {
         k: (float(rows[a.checkpoint][f"absrel@{k}"]) / float(rows[a.baseline][f"absrel@{k}"]) - 1) * 100
         for k in REGIONS
@@ -192,6 +228,21 @@ def main() -> int:
         + " (the issue's targets: textureless at least -15 %, repetitive at least -10 %, no class above +2 %).",
         "",
         "![depth error per surface class](results/absrel_by_class.png)",
+        "",
+        "## By group of sequences",
+        "",
+        "Means over the sequences of each group (`registered`: share of views with a camera; AbsRel as above).",
+        "",
+        *by_group,
+        "",
+        *(
+            [
+                f"Indoor mAA@30: `{a.checkpoint}` {maa_in[a.checkpoint]:.3f}, `{a.baseline}` {maa_in[a.baseline]:.3f} "
+                "(the issue's target: higher for the model)."
+            ]
+            if a.checkpoint in maa_in and a.baseline in maa_in
+            else []
+        ),
         "",
         "## Examples",
         "",

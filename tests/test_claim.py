@@ -75,3 +75,14 @@ def test_eval_names_baselines_and_runs_colmap(tmp_path):
     assert float(rows[base]["absrel@all"]) >= 0 and rows["colmap"]["absrel@all"] == "nan"
     delta = float(rows["Δ"]["absrel@all"])
     assert abs(delta - (float(rows[tiny_checkpoint_args()[1]]["absrel@all"]) - float(rows[base]["absrel@all"]))) < 1e-5
+
+
+def test_heldout_ground_truth_nearer_than_the_minimum_depth_is_not_scored():
+    from mono3r.eval.benchmarks import HELDOUT_MIN_DEPTH
+
+    seq = load_synthetic_heldout(n_frames=10, size=(48, 48), n_sequences=7)[6]  # a camera grazes a wall
+    frames = [f.load() for f in seq.frames]
+    near = sum(int(((f["depth"] > 0) & (f["depth"] < HELDOUT_MIN_DEPTH)).sum()) for f in frames)
+    assert near > 0  # the rendering has them ...
+    for f in frames:  # ... and the benchmark does not count them
+        assert not f["valid"][(f["depth"] < HELDOUT_MIN_DEPTH)].any() and f["valid"][f["depth"] >= 0.5].all()

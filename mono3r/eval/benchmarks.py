@@ -497,8 +497,11 @@ SYNTHETIC_SEQUENCES = [
 ]
 
 
-def _synthetic_sequence(name: str, kind: str, n_frames: int, size, seed: int, difficulty) -> Sequence:
-    """A rendered sequence; frames are rendered once, when the sequence is first read."""
+def _synthetic_sequence(
+    name: str, kind: str, n_frames: int, size, seed: int, difficulty, min_depth: float = 0.0
+) -> Sequence:
+    """A rendered sequence; frames are rendered once, when the sequence is first read. Pixels
+    whose true depth is below ``min_depth`` (metres) are not valid ground truth."""
     from ..data.synthetic import render_scene
 
     cache: list = []
@@ -510,7 +513,7 @@ def _synthetic_sequence(name: str, kind: str, n_frames: int, size, seed: int, di
         return {
             "image": v.image,
             "depth": v.depth.astype(np.float64),
-            "valid": v.valid,
+            "valid": v.valid & (v.depth >= min_depth),
             "K": v.K,
             "cam2world": v.cam2world,
             "labels": v.labels,
@@ -536,7 +539,11 @@ def load_synthetic(
 # seeds HELDOUT_FIRST_SEED + k from the evaluation split; kinds cycle indoor / object / outdoor;
 # every third scene is dominated by textureless (k % 6 == 0) or repetitive (k % 6 == 3)
 # surfaces; the others draw their texture mix, lighting and thin structures from their seed.
+# Ground truth nearer than HELDOUT_MIN_DEPTH is not scored: no depth sensor reads a surface 2 cm
+# from the lens, and the relative error there (one camera of sequence 06 grazes a wall; 4.3 % of
+# that sequence's pixels, none of any other) would outweigh the rest of the benchmark.
 HELDOUT_SEQUENCES = 36
+HELDOUT_MIN_DEPTH = 0.1  # metres
 HELDOUT_FIRST_SEED = 901_000
 HELDOUT_DOMINATED = {
     0: ("textureless", {"none": 0.75, "weak": 0.25}),
@@ -560,7 +567,8 @@ def load_synthetic_heldout(
             diff = Difficulty(texture_mix=mix, thin_structures=1)
         else:
             label, diff = "mixed", random_difficulty(seed)
-        out.append(_synthetic_sequence(f"{k:02d}-{kind}-{label}", kind, n_frames, size, seed, diff))
+        name = f"{k:02d}-{kind}-{label}"
+        out.append(_synthetic_sequence(name, kind, n_frames, size, seed, diff, min_depth=HELDOUT_MIN_DEPTH))
     return out
 
 

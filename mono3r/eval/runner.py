@@ -292,6 +292,16 @@ def _result_is_current(out: Path, method: str, safe: str, digest: str) -> bool:
         return False  # a damaged file is recomputed
 
 
+def sequence_metrics(out, method: str, sequences: list[str] | None = None) -> dict[str, dict]:
+    """``{sequence file stem: metrics}`` of ``method``'s results in ``out`` (sorted by stem),
+    only those of ``sequences`` if given; e.g. to average over a subset of a benchmark."""
+    files = sorted((Path(out) / _folder(method)).glob("*.json"))
+    if sequences is not None:
+        keep = set(sequences)
+        files = [f for f in files if f.stem in keep]
+    return {f.stem: json.loads(f.read_text())["metrics"] for f in files}
+
+
 def summarize(
     out,
     methods: list[str],
@@ -307,13 +317,9 @@ def summarize(
     out = Path(out)
     rows = {}
     for m in methods:
-        files = sorted((out / _folder(m)).glob("*.json"))
-        if sequences is not None:
-            keep = set(sequences)
-            files = [f for f in files if f.stem in keep]
-        if not files:
+        per = list(sequence_metrics(out, m, sequences).values())
+        if not per:
             continue
-        per = [json.loads(f.read_text())["metrics"] for f in files]
         rows[m] = {c: _mean(p.get(c, float("nan")) for p in per) for c in ALL_COLUMNS}
         rows[m]["sequences"] = len(per)
     if main in rows and reference in rows:
