@@ -160,7 +160,7 @@ def main(argv=None) -> int:
             else []
         ),
         "",
-        "| row | " + " | ".join(COLUMNS) + " | train min |",
+        "| row | " + " | ".join(COLUMNS) + " | train min (wall, shared CPU) |",
         "| --- | " + " | ".join("---" for _ in COLUMNS) + " | --- |",
     ]
     for r in rows:
@@ -173,7 +173,7 @@ def main(argv=None) -> int:
         lines += [
             "",
             "Against the fair control (the same parts trained on the same data for the same budget, without the "
-            "monocular branch); depth error in % (negative: the monocular cues help), mAA@30 in points:",
+            "monocular branch); depth error in % (negative: the monocular cues help), mAA@30 as a difference:",
             "",
             "| row | control | AbsRel all | textureless | repetitive | mAA@30 |",
             "| --- | --- | --- | --- | --- | --- |",
