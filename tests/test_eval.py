@@ -22,7 +22,7 @@ from mono3r.eval.benchmarks import (
     write_7scenes,
     write_nrgbd,
 )
-from mono3r.eval.runner import _folder
+from mono3r.eval.runner import method_folder
 
 
 def _views(h, w, K, n=3, seed=2):
@@ -135,7 +135,7 @@ def test_eval_synthetic_end_to_end(tmp_path, capsys):
     assert table[0].startswith("| Dataset | Method | mAA30") and table[4].startswith("| synthetic | Δ |")
     ck = tiny_checkpoint_args()[1]  # rows are named by the checkpoint as given
     names = {"mono3r": ck, "dust3r": f"{ck} (refinement off)"}
-    per = {m: sorted((tmp_path / _folder(n)).glob("*.json")) for m, n in names.items()}
+    per = {m: sorted((tmp_path / method_folder(n)).glob("*.json")) for m, n in names.items()}
     assert all(len(v) == 2 for v in per.values())
     frames = json.loads((tmp_path / "frames" / "indoor-textureless.json").read_text())
     assert len(frames["frame_ids"]) == 3 and frames["seed"] == 0

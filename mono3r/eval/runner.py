@@ -271,19 +271,21 @@ def evaluate(
                 # bars inside each sequence too: per batch of pairs, per alignment iteration
                 r = run_method(net, images, gt, iters, graph, progress=progress, pose=pose)
             r.update(sequence=seq.name, method=m, frame_ids=ids, units=seq.units, model_digest=digests[m])
-            atomic_write(out / _folder(m) / f"{safe}.json", lambda t, r=r: Path(t).write_text(json.dumps(r, indent=2)))
+            atomic_write(
+                out / method_folder(m) / f"{safe}.json", lambda t, r=r: Path(t).write_text(json.dumps(r, indent=2))
+            )
     summary = summarize(out, list(methods), benchmark, main, reference, sequences=seq_files)
     summary["total_time_s"] = time.perf_counter() - t_start
     return summary
 
 
-def _folder(method: str) -> str:
+def method_folder(method: str) -> str:
     """The per-sequence results folder of a method (its name, made a safe folder name)."""
     return "".join(ch if ch.isalnum() or ch in "-_.() " else "_" for ch in method).strip(" .") or "_"
 
 
 def _result_is_current(out: Path, method: str, safe: str, digest: str) -> bool:
-    path = out / _folder(method) / f"{safe}.json"
+    path = out / method_folder(method) / f"{safe}.json"
     if not path.is_file():
         return False
     try:
@@ -295,7 +297,7 @@ def _result_is_current(out: Path, method: str, safe: str, digest: str) -> bool:
 def sequence_metrics(out, method: str, sequences: list[str] | None = None) -> dict[str, dict]:
     """``{sequence file stem: metrics}`` of ``method``'s results in ``out`` (sorted by stem),
     only those of ``sequences`` if given; e.g. to average over a subset of a benchmark."""
-    files = sorted((Path(out) / _folder(method)).glob("*.json"))
+    files = sorted((Path(out) / method_folder(method)).glob("*.json"))
     if sequences is not None:
         keep = set(sequences)
         files = [f for f in files if f.stem in keep]
