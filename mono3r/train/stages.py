@@ -238,8 +238,11 @@ class Mono3RTask(Task):
             self.model.set_trainable(k if spec.trainable == "paper" else 0)
 
     def loss(self, v1, v2, device):
+        return self.loss_of(self.forward(v1["img"].to(device), v2["img"].to(device)), v1, v2, device)
+
+    def loss_of(self, out, v1, v2, device):
+        """The loss and its parts for ``out``, the model's output on the pair ``v1, v2``."""
         gt1, gt2 = gt_in_view1_frame(v1, v2)
-        out = self.forward(v1["img"].to(device), v2["img"].to(device))
         m1, m2 = v1["valid_mask"].to(device), v2["valid_mask"].to(device)
         gt1, gt2 = gt1.to(device), gt2.to(device)
         res = mono3r_loss(out, gt1, gt2, m1, m2)
