@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import sys
 from pathlib import Path
 
@@ -29,7 +28,7 @@ import torch
 from mono3r.checkpoints.state_dict import atomic_write
 from mono3r.eval.benchmarks import HELDOUT_SEQUENCES, load_synthetic_heldout
 from mono3r.eval.metrics import REGION_CLASSES, median_scale
-from mono3r.eval.runner import REGIONS, evaluate, method_folder, parse_shard, prepare_frame, sequence_metrics
+from mono3r.eval.runner import REGIONS, evaluate, mean_metrics, parse_shard, prepare_frame, sequence_results
 from mono3r.io.export import colormap
 from mono3r.models.cpu_inference import optimize_for_cpu_inference_
 from mono3r.multiview import global_align, make_pairs, run_pairs
@@ -84,28 +83,26 @@ GROUPS = {
 GROUP_COLUMNS = ["mAA@30", "RRA@15", "RTA@15", "registered", "absrel@all", "absrel@textureless", "absrel@repetitive"]
 
 
-def _result_files(out: Path, method: str, stems: list[str]) -> list[Path]:
-    folder = out / method_folder(method)
-    return [folder / f"{n}.json" for n in stems if (folder / f"{n}.json").is_file()]
-
-
-def group_table(out: Path, methods: list[str], stems: list[str]) -> list[str]:
-    """Markdown rows: each method's mean metrics over each sequence group."""
-    lines = ["| Group | sequences | Method | " + " | ".join(GROUP_COLUMNS) + " |", "|---|---|---|" + "---|" * 7]
+def group_means(out: Path, methods: list[str], stems: list[str]) -> dict[str, dict[str, dict]]:
+    """``{group: {method: mean metrics and "sequences"}}`` over each group's sequences."""
+    table = {}
     for group, keys in GROUPS.items():
         members = [n for n in stems if any(k in n for k in keys)]
+        table[group] = {}
         for m in methods:
-            per = list(sequence_metrics(out, m, members).values())
-            if not per:
-                continue
-            vals = [
-                np.nanmean([p.get(c, np.nan) for p in per])
-                if any(np.isfinite(p.get(c, np.nan)) for p in per)
-                else np.nan
-                for c in GROUP_COLUMNS
-            ]
-            cells = ["–" if not np.isfinite(v) else f"{v:.3f}" for v in vals]
-            lines.append(f"| {group} | {len(per)} | {m} | " + " | ".join(cells) + " |")
+            per = [r["metrics"] for r in sequence_results(out, m, members).values()]
+            if per:
+                table[group][m] = mean_metrics(per, GROUP_COLUMNS) | {"sequences": len(per)}
+    return table
+
+
+def group_table(means: dict[str, dict[str, dict]]) -> list[str]:
+    """Markdown rows of :func:`group_means`."""
+    lines = ["| Group | sequences | Method | " + " | ".join(GROUP_COLUMNS) + " |", "|---|---|---|" + "---|" * 7]
+    for group, per_method in means.items():
+        for m, v in per_method.items():
+            cells = ["–" if not np.isfinite(v[c]) else f"{v[c]:.3f}" for c in GROUP_COLUMNS]
+            lines.append(f"| {group} | {v['sequences']} | {m} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -183,9 +180,7 @@ def main() -> int:
         for k in (0, 3)  # textureless- and repetitive-dominated scenes
     ]
     stems = [q.name.replace("/", "__") for q in load_synthetic_heldout(n_frames=10, n_sequences=a.limit)]
-    compute_min = (
-        sum(json.loads(f.read_text())["time_s"] for m in methods for f in _result_files(Path(a.out), m, stems)) / 60
-    )
+    compute_min = sum(r["time_s"] for m in methods for r in sequence_results(a.out, m, stems).values()) / 60
     pose = ["RRA@5", "RRA@10", "RRA@15", "RTA@5", "RTA@10", "RTA@15", "mAA@30", "acc_mean", "comp_mean"]
     lines = [
         "# Results: the paper's claim in miniature",
@@ -226,9 +221,8 @@ def main() -> int:
             continue
         f = (lambda v: f"{float(v):+.4f}") if m == "Δ" else (lambda v: f"{float(v):.4f}")
         lines.append(f"| {m} | " + " | ".join(f(r[f"absrel@{k}"]) for k in REGIONS) + " |")
-    by_group = group_table(Path(a.out), methods, stems)
-    indoor = {m: list(sequence_metrics(a.out, m, [n for n in stems if "-indoor-" in n]).values()) for m in methods}
-    maa_in = {m: np.mean([p["mAA@30"] for p in v]) for m, v in indoor.items() if v}
+    means = group_means(Path(a.out), methods, stems)
+    maa_in = {m: v["mAA@30"] for m, v in means["indoor (all)"].items()}
     rel = {
         k: (float(rows[a.checkpoint][f"absrel@{k}"]) / float(rows[a.baseline][f"absrel@{k}"]) - 1) * 100
         for k in REGIONS
@@ -245,7 +239,7 @@ def main() -> int:
         "",
         "Means over the sequences of each group (`registered`: share of views with a camera; AbsRel as above).",
         "",
-        *by_group,
+        *group_table(means),
         "",
         *(
             [

@@ -294,14 +294,20 @@ def _result_is_current(out: Path, method: str, safe: str, digest: str) -> bool:
         return False  # a damaged file is recomputed
 
 
-def sequence_metrics(out, method: str, sequences: list[str] | None = None) -> dict[str, dict]:
-    """``{sequence file stem: metrics}`` of ``method``'s results in ``out`` (sorted by stem),
-    only those of ``sequences`` if given; e.g. to average over a subset of a benchmark."""
+def sequence_results(out, method: str, sequences: list[str] | None = None) -> dict[str, dict]:
+    """``{sequence file stem: result record}`` (``metrics``, ``time_s``, ...) of ``method``'s
+    results in ``out``, sorted by stem; only those of ``sequences`` if given, e.g. to average over
+    a subset of a benchmark."""
     files = sorted((Path(out) / method_folder(method)).glob("*.json"))
     if sequences is not None:
         keep = set(sequences)
         files = [f for f in files if f.stem in keep]
-    return {f.stem: json.loads(f.read_text())["metrics"] for f in files}
+    return {f.stem: json.loads(f.read_text()) for f in files}
+
+
+def mean_metrics(per: list[dict], columns: list[str]) -> dict[str, float]:
+    """Per column, the mean over the finite values of ``per`` (metric dicts); NaN where none is."""
+    return {c: _mean(p.get(c, float("nan")) for p in per) for c in columns}
 
 
 def summarize(
@@ -319,10 +325,10 @@ def summarize(
     out = Path(out)
     rows = {}
     for m in methods:
-        per = list(sequence_metrics(out, m, sequences).values())
+        per = [r["metrics"] for r in sequence_results(out, m, sequences).values()]
         if not per:
             continue
-        rows[m] = {c: _mean(p.get(c, float("nan")) for p in per) for c in ALL_COLUMNS}
+        rows[m] = mean_metrics(per, ALL_COLUMNS)
         rows[m]["sequences"] = len(per)
     if main in rows and reference in rows:
         rows["Δ"] = {c: rows[main][c] - rows[reference][c] for c in ALL_COLUMNS}
