@@ -70,8 +70,8 @@ CONTROLS = {
     "N=2 (hard mix)": "DUSt3R hard mix (k=2)",
 }
 HARD_MIX_ROWS = ("N=2 (hard mix)", "DUSt3R hard mix (k=2)")
-COLUMNS = ["mAA@30", "RRA@15", "RTA@15", "acc_mean", "comp_mean"]
-COLUMNS += ["absrel@all", "absrel@textureless", "absrel@repetitive"]
+DEPTH_COLUMNS = ["absrel@all", "absrel@textureless", "absrel@repetitive"]
+COLUMNS = ["mAA@30", "RRA@15", "RTA@15", "acc_mean", "comp_mean", *DEPTH_COLUMNS]
 
 
 def _folder(row: str) -> str:
@@ -180,7 +180,7 @@ def main(argv=None) -> int:
         ]
         for r in paired:
             v, c = table[str(runs[r] / "model.safetensors")], table[str(runs[CONTROLS[r]] / "model.safetensors")]
-            rel = [(float(v[k]) / float(c[k]) - 1) * 100 for k in COLUMNS[5:]]
+            rel = [(float(v[k]) / float(c[k]) - 1) * 100 for k in DEPTH_COLUMNS]
             d_maa = float(v["mAA@30"]) - float(c["mAA@30"])
             lines.append(f"| {r} | {CONTROLS[r]} | " + " | ".join(f"{x:+.1f} %" for x in rel) + f" | {d_maa:+.3f} |")
     Path(a.doc).write_text("\n".join(lines) + "\n")
