@@ -238,7 +238,10 @@ def _cmd_train(args) -> int:
         refine_iters=args.refine_iters,
         fusion=args.fusion,
         refiner_width=args.refiner_width,
+        match_weight=args.match_weight,
     )
+    if args.match_weight and args.stage != "pairwise":
+        raise ValueError("--match-weight applies to --stage pairwise only (it supervises its cross-attention)")
     if args.stage == "pairwise":
         task = PairwiseTask(spec, load_pairwise(args.init) if args.init else None)
         if args.train_decoder_blocks is not None and not args.init:
@@ -352,6 +355,13 @@ def _positive_float(text: str) -> float:
     v = _finite_float(text)
     if v <= 0:
         raise argparse.ArgumentTypeError(f"{text!r}: expected a positive number")
+    return v
+
+
+def _non_negative_float(text: str) -> float:
+    v = _finite_float(text)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number >= 0")
     return v
 
 
@@ -587,6 +597,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         help="mono3r: a new refiner's condition-encoder, point-encoder and head widths as a multiple of the "
         "defaults (96, 64, 128), for capacity ablations",
+    )
+    tr.add_argument(
+        "--match-weight",
+        type=_non_negative_float,
+        default=0.0,
+        help="pairwise: weight of a cross-attention correspondence loss (each decoder block's attention of a "
+        "token on the other view's token it sees, from the ground truth; 0: DUSt3R's loss alone)",
     )
     tr.add_argument(
         "--train-decoder-blocks",

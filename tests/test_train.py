@@ -367,3 +367,32 @@ def test_refiner_width_sizes_a_new_refiner_that_round_trips(data, tmp_path):
             load_monocular(ck["monocular"]),
             refiner=task.model.refiner,
         )
+
+
+def test_match_weight_adds_a_cross_attention_loss_that_reaches_the_decoder(data, tmp_path, capsys):
+    from torch.utils.data import default_collate
+
+    from mono3r.cli import main
+
+    ds = _pairs(data)
+    items = [ds[i] for i in range(2)]
+    v1, v2 = (default_collate([it[k] for it in items]) for k in (0, 1))
+
+    def grad_of(weight):
+        torch.manual_seed(0)
+        task = _pairwise_task(match_weight=weight)
+        loss, parts = task.loss(v1, v2, torch.device("cpu"))
+        loss.backward()
+        attn = task.model.dec_blocks2[0].cross_attn
+        assert not attn._forward_hooks  # the loss's hooks are gone after the call
+        return parts, loss.item(), attn.projk.weight.grad.clone()
+
+    plain, l0, g0 = grad_of(0.0)
+    parts, l1, g1 = grad_of(0.5)
+    assert "match" not in plain and 0 <= parts["match_acc"] <= 1
+    assert parts["match"] > 0 and l1 == pytest.approx(l0 + 0.5 * parts["match"], rel=1e-5)
+    assert not torch.allclose(g0, g1)  # the match term's gradient reaches the decoder's attention
+    assert StageSpec("pairwise").to_dict() == StageSpec("pairwise", match_weight=0.0).to_dict()  # old states resume
+    args = ["train", "--data", str(data), "--out", str(tmp_path / "r"), "--steps", "1", "--match-weight", "0.1"]
+    assert main(args + ["--stage", "monocular"]) == 2
+    assert "--match-weight applies to --stage pairwise only" in capsys.readouterr().err

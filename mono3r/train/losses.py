@@ -170,3 +170,27 @@ def moge_loss(
     log_z = torch.log(p[..., 2].clamp_min(1e-12))
     anchor = (_masked_mean(log_z, v.to(log_z.dtype)) ** 2) * anchor_weight
     return MonoLossOutput(lp + mask_weight * lm + anchor, lp, lm)
+
+
+# ---------------------------------------------------------------------- cross-view attention supervision
+def attention_match_loss(
+    logits: torch.Tensor, target: torch.Tensor, matched: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cross-entropy of where cross-attention looks against the ground-truth corresponding token.
+
+    ``logits (B, heads, N_q, N_k)`` a decoder block's cross-attention scores (view ``a``'s
+    queries, view ``b``'s keys), ``target (B, N_q)`` the token of view ``b`` that each query's
+    token sees, ``matched (B, N_q)`` bool where it has one (see
+    :func:`~mono3r.geometry.patch_correspondences`). The loss is ``-log`` of the attention
+    weight on the target, averaged over heads first: one head looking at the right token is
+    enough, the others stay free. Returns the mean over matched queries and the fraction of them
+    whose head-averaged attention peaks on the target (no gradient).
+    """
+    p = logits.float().softmax(-1).mean(1)  # (B, N_q, N_k)
+    idx = target.clamp_min(0)[..., None]
+    nll = -p.gather(-1, idx)[..., 0].clamp_min(1e-8).log()
+    m = matched.to(nll.dtype)
+    loss = (nll * m).sum() / m.sum().clamp_min(1)
+    with torch.no_grad():
+        acc = ((p.argmax(-1) == target) & matched).sum() / matched.sum().clamp_min(1)
+    return loss, acc

@@ -23,12 +23,13 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from ..geometry.correspondences import patch_correspondences
 from ..geometry.pointmaps import depth_to_points
 from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
 from ..models.fusion import FUSIONS, MonoFusionNet
 from ..models.monocular import MoGeV1
 from ..models.pairwise import PairwiseConfig
-from .losses import moge_loss, mono3r_loss, pair_loss, refine_loss
+from .losses import attention_match_loss, moge_loss, mono3r_loss, pair_loss, refine_loss
 
 # Mono3R-mini's architectures (sized for a 2-core CPU; see docs/model_card.md).
 MINI_PAIRWISE = PairwiseConfig(
@@ -125,6 +126,7 @@ class StageSpec:
     refine_iters: int = 2
     fusion: str = "refine"  # mono3r stage: the paper's refinement, or one of models.fusion.FUSIONS
     refiner_width: float = 1.0  # mono3r stage: a new refiner's condition / point / head widths x this
+    match_weight: float = 0.0  # pairwise stage: weight of the cross-attention correspondence loss
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -133,6 +135,8 @@ class StageSpec:
             del d["fusion"]
         if d["refiner_width"] == 1.0:
             del d["refiner_width"]
+        if d["match_weight"] == 0.0:
+            del d["match_weight"]
         return d
 
 
@@ -172,10 +176,53 @@ class PairwiseTask(Task):
 
     def loss(self, v1, v2, device):
         gt1, gt2 = gt_in_view1_frame(v1, v2)
-        out = self.forward(v1["img"].to(device), v2["img"].to(device))
+        scores: list[tuple[int, torch.Tensor]] = []  # (querying view, cross-attention logits)
+        hooks = []
+        if self.spec.match_weight > 0:
+            for side, blocks in enumerate((self.model.dec_blocks, self.model.dec_blocks2)):
+                for blk in blocks:
+                    hooks.append(
+                        blk.cross_attn.register_forward_hook(
+                            lambda mod, args, _out, side=side: scores.append((side, mod.logits(*args)))
+                        )
+                    )
+        try:
+            out = self.forward(v1["img"].to(device), v2["img"].to(device))
+        finally:
+            for h in hooks:
+                h.remove()
         m1, m2 = v1["valid_mask"].to(device), v2["valid_mask"].to(device)
         loss = pair_loss(out.pts1, out.pts2, out.conf1, out.conf2, gt1.to(device), gt2.to(device), m1, m2)
-        return loss, {"pair": loss.item()}
+        parts = {"pair": loss.item()}
+        if scores:
+            match, acc = self.match_loss(scores, v1, v2, device)
+            loss = loss + self.spec.match_weight * match
+            parts |= {"match": match.item(), "match_acc": acc.item()}
+        return loss, parts
+
+    def match_loss(self, scores, v1, v2, device) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean :func:`~mono3r.train.losses.attention_match_loss` over every decoder block and
+        both directions (view 1's queries on view 2's tokens and the reverse), against the
+        ground-truth token correspondences of the pair; and the mean peak accuracy."""
+        corr = []
+        for a, b in ((v1, v2), (v2, v1)):
+            w2c = torch.linalg.inv(b["camera_pose"].double())
+            corr.append(
+                tuple(
+                    t.to(device)
+                    for t in patch_correspondences(
+                        a["pts3d"].double(),
+                        a["valid_mask"],
+                        w2c,
+                        b["camera_intrinsics"].double(),
+                        b["depthmap"].double(),
+                        b["valid_mask"],
+                        self.model.cfg.patch_size,
+                    )
+                )
+            )
+        terms = [attention_match_loss(logits, *corr[side]) for side, logits in scores]
+        return torch.stack([t[0] for t in terms]).mean(), torch.stack([t[1] for t in terms]).mean()
 
     def export(self, path):
         from ..checkpoints.dust3r import save_pairwise

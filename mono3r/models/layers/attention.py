@@ -52,6 +52,16 @@ class CrossAttention(nn.Module):
         self.projv = nn.Linear(dim, dim, bias=qkv_bias)
         self.proj = nn.Linear(dim, dim)
 
+    def _query_key(self, x, y, rope_x, rope_y) -> tuple[torch.Tensor, torch.Tensor]:
+        dt = weight_dtype(self.projq)
+        q = _heads(self.projq(x.to(dt)), self.num_heads)
+        k = _heads(self.projk(y.to(dt)), self.num_heads)
+        if rope_x is not None:
+            q = apply_rope(q, rope_x)
+        if rope_y is not None:
+            k = apply_rope(k, rope_y)
+        return q, k
+
     def forward(
         self,
         x: torch.Tensor,
@@ -60,14 +70,19 @@ class CrossAttention(nn.Module):
         rope_y: RopeTable | None = None,
     ) -> torch.Tensor:
         b, n, c = x.shape
-        dt = weight_dtype(self.projq)
-        q = _heads(self.projq(x.to(dt)), self.num_heads)
-        yd = y.to(dt)
-        k = _heads(self.projk(yd), self.num_heads)
-        v = _heads(self.projv(yd), self.num_heads)
-        if rope_x is not None:
-            q = apply_rope(q, rope_x)
-        if rope_y is not None:
-            k = apply_rope(k, rope_y)
+        q, k = self._query_key(x, y, rope_x, rope_y)
+        v = _heads(self.projv(y.to(weight_dtype(self.projv))), self.num_heads)
         out = F.scaled_dot_product_attention(q, k, v)
         return self.proj(out.transpose(1, 2).reshape(b, n, c)).to(x.dtype)
+
+    def logits(
+        self,
+        x: torch.Tensor,
+        y: torch.Tensor,
+        rope_x: RopeTable | None = None,
+        rope_y: RopeTable | None = None,
+    ) -> torch.Tensor:
+        """The attention scores ``(B, heads, N_x, N_y)`` before the softmax, as ``forward`` uses
+        them (``q k^T / sqrt(head_dim)``); for losses on where a query looks."""
+        q, k = self._query_key(x, y, rope_x, rope_y)
+        return q @ k.transpose(-1, -2) * q.shape[-1] ** -0.5
