@@ -1,12 +1,17 @@
 """Has a pairwise network learned relative pose? Predicted against true relative rotation of
 held-out pairs, binned by the true angle.
 
-    python bench/pair_rotation.py CKPT [CKPT ...] [--scenes 9]
+    python bench/pair_rotation.py CKPT [CKPT ...] [--scenes 9] [--attention]
 
 Every ordered pair of ``--scenes`` held-out 4-view scenes (evaluation seeds, indoor / object /
 outdoor in turn). Per bin of the true angle: pairs, the median of predicted / true angle (1: the
 network turns view 2 by the whole rotation; 0: it predicts no rotation) and the median error
 (:func:`mono3r.eval.heldout.relative_rotations`). One JSON line per checkpoint.
+
+With ``--attention``, also where the decoder's cross-attention looks: per decoder block, the
+share of tokens (with a ground-truth partner in the other view,
+:func:`mono3r.geometry.patch_correspondences`) whose head-averaged attention peaks on that
+partner, over all pairs and per bin of the true angle. Chance is ``1 / tokens`` (0.005 at 224).
 """
 
 from __future__ import annotations
@@ -18,10 +23,42 @@ import numpy as np
 import torch
 
 from mono3r.eval.heldout import heldout_scenes, network_images, relative_rotations
+from mono3r.eval.metrics import rotation_angle_deg
+from mono3r.geometry import patch_correspondences
+from mono3r.geometry.pointmaps import depth_to_world
+from mono3r.models import PairwiseNet
+from mono3r.models.pairwise import cross_attention_scores
 from mono3r.multiview import make_pairs, run_pairs
 from mono3r.multiview.reconstruct import load_model
+from mono3r.train.losses import attention_match_loss
 
 BINS = [(0, 10), (10, 30), (30, 60), (60, 180)]
+
+
+@torch.no_grad()
+def attention_peaks(net: PairwiseNet, views) -> list[tuple[float, list[float]]]:
+    """Per ordered pair ``(i, j)`` of one scene: the true relative rotation angle (degrees) and,
+    per decoder block, the share of view i's matched tokens whose attention on view j peaks on
+    their partner."""
+    pairs = torch.as_tensor(make_pairs(len(views), "complete"))
+    imgs = network_images(views)
+    i, j = pairs[:, 0], pairs[:, 1]
+    f64 = lambda a: torch.from_numpy(np.stack(a)).double()  # noqa: E731
+    world = f64([depth_to_world(v.depth, v.K, v.cam2world) for v in views])
+    depth, K, c2w = f64([v.depth for v in views]), f64([v.K for v in views]), f64([v.cam2world for v in views])
+    valid = torch.from_numpy(np.stack([v.valid for v in views]))
+    target, matched = patch_correspondences(
+        world[i], valid[i], torch.linalg.inv(c2w[j]), K[j], depth[j], valid[j], net.cfg.patch_size
+    )
+    with cross_attention_scores(net) as scores:
+        net(imgs[i], imgs[j])
+    first = sorted((k, logits) for view, k, logits in scores if view == 0)
+    out = []
+    for p in range(len(pairs)):
+        angle = rotation_angle_deg(views[i[p]].cam2world[:3, :3].T @ views[j[p]].cam2world[:3, :3])
+        accs = [float(attention_match_loss(lg[p : p + 1], target[p : p + 1], matched[p : p + 1])[1]) for _, lg in first]
+        out.append((angle, accs))
+    return out
 
 
 def main(argv=None) -> int:
@@ -29,15 +66,18 @@ def main(argv=None) -> int:
     p.add_argument("checkpoints", nargs="+", help="pairwise checkpoints (or Mono3R ones: their refined output)")
     p.add_argument("--scenes", type=int, default=9)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--attention", action="store_true", help="also: does cross-attention find the partner token")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     scenes = heldout_scenes(a.scenes, 4)
     for ck in a.checkpoints:
         model = load_model(ck)
-        rot = []
+        rot, peaks = [], []
         for views in scenes:
             pred = run_pairs(model, network_images(views), make_pairs(len(views), "complete"), progress=False)
             rot.append(relative_rotations(pred, np.stack([v.cam2world for v in views])))
+            if a.attention:
+                peaks += attention_peaks(getattr(model, "pairwise", model), views)
         rot = np.concatenate(rot)
         out = {
             "checkpoint": ck,
@@ -54,6 +94,14 @@ def main(argv=None) -> int:
                     "pred/true": round(ratio, 2),
                     "err_median_deg": round(float(np.median(rot[sel, 2])), 1),
                 }
+        if peaks:
+            angle = np.array([x[0] for x in peaks])
+            acc = np.array([x[1] for x in peaks])  # (pairs, blocks)
+            out["attention peak on partner, per block"] = [round(float(x), 3) for x in acc.mean(0)]
+            for lo, hi in BINS:
+                sel = (angle >= lo) & (angle < hi)
+                if sel.any():
+                    out[f"true {lo}-{hi} deg"]["attention per block"] = [round(float(x), 3) for x in acc[sel].mean(0)]
         print(json.dumps(out), flush=True)
     return 0
 

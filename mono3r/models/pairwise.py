@@ -15,8 +15,10 @@ Conventions
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -455,3 +457,28 @@ class PairwiseNet(nn.Module):
     def num_parameters(self) -> int:
         """Unique parameters (aliased DPT convs counted once)."""
         return sum(p.numel() for p in self.parameters())
+
+
+@contextlib.contextmanager
+def cross_attention_scores(net: PairwiseNet) -> Iterator[list[tuple[int, int, torch.Tensor]]]:
+    """Within the ``with`` block, every decoder block's cross-attention scores, in call order.
+
+    Yields a list that fills with ``(view, block, logits)``: ``view`` 0 for the first view's
+    decoder (its queries, the second view's keys), 1 for the second's; ``logits (B, heads, N, N)``
+    as :meth:`~mono3r.models.layers.attention.CrossAttention.logits` gives them, with gradient.
+    The hooks are removed on leaving, also on an error.
+    """
+    found: list[tuple[int, int, torch.Tensor]] = []
+    hooks = []
+    for view, blocks in enumerate((net.dec_blocks, net.dec_blocks2)):
+        for k, blk in enumerate(blocks):
+
+            def hook(mod, args, _out, view=view, k=k):
+                found.append((view, k, mod.logits(*args)))
+
+            hooks.append(blk.cross_attn.register_forward_hook(hook))
+    try:
+        yield found
+    finally:
+        for h in hooks:
+            h.remove()

@@ -17,6 +17,7 @@ Batches are ``(view1, view2)`` dicts from :class:`~mono3r.data.ViewPairDataset`.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -28,7 +29,7 @@ from ..geometry.pointmaps import depth_to_points
 from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
 from ..models.fusion import FUSIONS, MonoFusionNet
 from ..models.monocular import MoGeV1
-from ..models.pairwise import PairwiseConfig
+from ..models.pairwise import PairwiseConfig, cross_attention_scores
 from .losses import attention_match_loss, moge_loss, mono3r_loss, pair_loss, refine_loss
 
 # Mono3R-mini's architectures (sized for a 2-core CPU; see docs/model_card.md).
@@ -176,21 +177,9 @@ class PairwiseTask(Task):
 
     def loss(self, v1, v2, device):
         gt1, gt2 = gt_in_view1_frame(v1, v2)
-        scores: list[tuple[int, torch.Tensor]] = []  # (querying view, cross-attention logits)
-        hooks = []
-        if self.spec.match_weight > 0:
-            for side, blocks in enumerate((self.model.dec_blocks, self.model.dec_blocks2)):
-                for blk in blocks:
-                    hooks.append(
-                        blk.cross_attn.register_forward_hook(
-                            lambda mod, args, _out, side=side: scores.append((side, mod.logits(*args)))
-                        )
-                    )
-        try:
+        matching = self.spec.match_weight > 0
+        with cross_attention_scores(self.model) if matching else contextlib.nullcontext([]) as scores:
             out = self.forward(v1["img"].to(device), v2["img"].to(device))
-        finally:
-            for h in hooks:
-                h.remove()
         m1, m2 = v1["valid_mask"].to(device), v2["valid_mask"].to(device)
         loss = pair_loss(out.pts1, out.pts2, out.conf1, out.conf2, gt1.to(device), gt2.to(device), m1, m2)
         parts = {"pair": loss.item()}
@@ -221,7 +210,7 @@ class PairwiseTask(Task):
                     )
                 )
             )
-        terms = [attention_match_loss(logits, *corr[side]) for side, logits in scores]
+        terms = [attention_match_loss(logits, *corr[view]) for view, _, logits in scores]
         return torch.stack([t[0] for t in terms]).mean(), torch.stack([t[1] for t in terms]).mean()
 
     def export(self, path):
