@@ -104,3 +104,38 @@ def test_attention_match_loss_rewards_attention_on_the_target():
     assert attention_match_loss(wrong, target, matched)[0].item() < 1e-6
     assert attention_match_loss(wrong, target, torch.ones_like(matched))[0].item() > 1.0
     assert attention_match_loss(wrong, target, torch.zeros_like(matched))[0].item() == 0.0
+
+
+def test_cross_attention_logits_are_the_scores_forward_uses():
+    from mono3r.models.layers.attention import CrossAttention, _heads
+    from mono3r.models.layers.rope import grid_positions, rope_table
+
+    torch.manual_seed(0)
+    attn = CrossAttention(24, 3)
+    x, y = torch.randn(2, 6, 24), torch.randn(2, 8, 24)
+    rx, ry = (rope_table(grid_positions(2, h, w), 8) for h, w in ((2, 3), (2, 4)))
+    logits = attn.logits(x, y, rx, ry)
+    assert logits.shape == (2, 3, 6, 8)
+    v = _heads(attn.projv(y), 3)
+    by_hand = attn.proj((logits.softmax(-1) @ v).transpose(1, 2).reshape(2, 6, 24))
+    torch.testing.assert_close(by_hand, attn(x, y, rx, ry), rtol=1e-5, atol=1e-6)
+
+
+def test_cross_attention_scores_collects_every_block_and_removes_its_hooks():
+    from conftest import tiny_checkpoints
+
+    from mono3r.checkpoints import load_pairwise
+    from mono3r.models.pairwise import cross_attention_scores
+
+    net = load_pairwise(tiny_checkpoints()["pairwise"])
+    img = torch.rand(2, 3, 32, 32) * 2 - 1
+    with torch.no_grad(), cross_attention_scores(net) as scores:
+        net(img, img.flip(-1))
+    depth = len(net.dec_blocks)
+    assert sorted((v, k) for v, k, _ in scores) == [(v, k) for v in (0, 1) for k in range(depth)]
+    n = (32 // net.cfg.patch_size) ** 2
+    assert all(lg.shape == (2, net.cfg.dec_num_heads, n, n) for _, _, lg in scores)
+    assert not any(b.cross_attn._forward_hooks for b in (*net.dec_blocks, *net.dec_blocks2))
+    with torch.no_grad():
+        net(img, img)
+    assert len(scores) == 2 * depth  # nothing is collected after the block
