@@ -1,7 +1,7 @@
 """Mono3R-mini's targets on held-out synthetic scenes (seeds from the eval split, never trained on).
 
     python bench/mini_heldout.py [--checkpoint mono3r-mini] [--baseline dust3r-mini] \
-        [--scenes 12] [--sequences 5] [--json out.json]
+        [--scenes 12] [--sequences 5] [--seen 0] [--json out.json]
 
 Prints, per model:
 - monocular branch: depth AbsRel after per-image scale+shift, sky IoU (target <= 0.12, >= 0.95);
@@ -9,6 +9,9 @@ Prints, per model:
   scaling (target <= 0.10); for Mono3R also the refined P^N;
 - 10-view indoor sequences after global alignment: RRA@15, RTA@15, mAA@30 (targets 0.95 / 0.85 / 0.70);
 - the committed examples: max per-camera rotation error (target < 5 deg).
+With ``--seen K``, the monocular and pairwise figures also on K training scenes seen from new
+viewpoints (:func:`mono3r.eval.heldout.training_scenes`): the gap to the held-out figures is
+what the model learnt only for the scenes it saw.
 """
 
 from __future__ import annotations
@@ -23,7 +26,13 @@ import torch
 
 from mono3r.checkpoints import load_pairwise
 from mono3r.data.splits import EVAL
-from mono3r.eval.heldout import evaluate_monocular, evaluate_multiview, evaluate_pairs, heldout_scenes
+from mono3r.eval.heldout import (
+    evaluate_monocular,
+    evaluate_multiview,
+    evaluate_pairs,
+    heldout_scenes,
+    training_scenes,
+)
 from mono3r.eval.metrics import camera_errors
 from mono3r.models import Mono3R
 from mono3r.multiview import reconstruct
@@ -48,6 +57,7 @@ def main() -> None:
     p.add_argument("--baseline", default="dust3r-mini", help="pairwise-only checkpoint, or 'none'")
     p.add_argument("--scenes", type=int, default=12, help="held-out scenes of 4 views (mono + pair metrics)")
     p.add_argument("--sequences", type=int, default=5, help="10-view indoor sequences (pose metrics)")
+    p.add_argument("--seen", type=int, default=0, help="training scenes of 4 views, scored too (generalisation gap)")
     p.add_argument("--json", help="write the figures here too")
     p.add_argument("--threads", type=int, default=2)
     a = p.parse_args()
@@ -65,6 +75,10 @@ def main() -> None:
     r = {"monocular": evaluate_monocular(model.monocular, scenes)}
     r["pairwise_PN"] = evaluate_pairs(model, scenes)
     r["pairwise_P0"] = evaluate_pairs(model.pairwise, scenes)  # the same weights before refinement
+    if a.seen:
+        seen = training_scenes(a.seen, 4)
+        r["monocular_seen_scenes"] = evaluate_monocular(model.monocular, seen)
+        r["pairwise_P0_seen_scenes"] = evaluate_pairs(model.pairwise, seen)
     r["multiview"] = evaluate_multiview(model, seqs)
     r["examples_max_rot_deg"] = _examples(a.checkpoint)
     report[a.checkpoint] = r

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from conftest import parity_file, tiny_checkpoint_args
 
+from mono3r.data import write_dataset
 from mono3r.data.splits import EVAL
 from mono3r.eval.benchmarks import HELDOUT_FIRST_SEED, HELDOUT_SEQUENCES, load_synthetic_heldout
 from mono3r.eval.metrics import pose_metrics, region_depth_metrics
@@ -86,3 +87,19 @@ def test_heldout_ground_truth_nearer_than_the_minimum_depth_is_not_scored():
     assert near > 0  # the rendering has them ...
     for f in frames:  # ... and the benchmark does not count them
         assert not f["valid"][(f["depth"] < HELDOUT_MIN_DEPTH)].any() and f["valid"][f["depth"] >= 0.5].all()
+
+
+def test_training_scenes_are_the_recipes_training_scenes(tmp_path):
+    from mono3r.data.dataset import load_view
+    from mono3r.data.splits import TRAIN
+    from mono3r.eval.heldout import training_scenes
+
+    root = tmp_path / "train"
+    write_dataset(root, scenes=3, views=2, kind="mixed", seed=0, size=(32, 32), vary_difficulty=True, progress=False)
+    seen = training_scenes(3, 2, size=(32, 32))
+    for s, views in enumerate(seen):
+        assert s in TRAIN
+        for k, v in enumerate(views):
+            stored = load_view(root / f"scene_{s:06d}", k)
+            assert np.array_equal(stored["image"], v.image)
+            np.testing.assert_allclose(stored["cam2world"], v.cam2world, atol=1e-6)

@@ -40,6 +40,18 @@ def heldout_scenes(n: int, n_views: int, first_seed: int = EVAL.start, kinds=KIN
     ]
 
 
+def training_scenes(n: int, n_views: int, size=(224, 224)):
+    """The first ``n`` training scenes of the shipped recipe (``mono3r synth --kind mixed
+    --vary-difficulty --seed 0``: seeds ``0 ..``, kinds cycled as there), seen from ``n_views``
+    new viewpoints (the trajectory depends on the view count). Scored beside
+    :func:`heldout_scenes` they separate what a model has not learned from what it learned
+    only for the scenes it saw."""
+    return [
+        render_scene(KINDS[s % len(KINDS)], n_views=n_views, size=size, seed=s, difficulty=random_difficulty(s))
+        for s in range(n)
+    ]
+
+
 def median_scaled_absrel(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
     """AbsRel ``mean |s d - d*| / d*`` with ``s = median(d*) / median(d)`` over valid pixels."""
     p, g = pred[valid].astype(np.float64), gt[valid].astype(np.float64)
