@@ -1,17 +1,18 @@
 """Has a pairwise network learned relative pose? Predicted against true relative rotation of
 held-out pairs, binned by the true angle.
 
-    python bench/pair_rotation.py CKPT [CKPT ...] [--scenes 9] [--attention]
+    python bench/pair_rotation.py CKPT [CKPT ...] [--scenes 9] [--attention] [--seen]
 
 Every ordered pair of ``--scenes`` held-out 4-view scenes (evaluation seeds, indoor / object /
 outdoor in turn). Per bin of the true angle: pairs, the median of predicted / true angle (1: the
 network turns view 2 by the whole rotation; 0: it predicts no rotation) and the median error
 (:func:`mono3r.eval.heldout.relative_rotations`). One JSON line per checkpoint.
 
-With ``--attention``, also where the decoder's cross-attention looks: per decoder block, the
-share of tokens (with a ground-truth partner in the other view,
-:func:`mono3r.geometry.patch_correspondences`) whose head-averaged attention peaks on that
-partner, over all pairs and per bin of the true angle. Chance is ``1 / tokens`` (0.005 at 224).
+With ``--seen``, the first ``--scenes`` training scenes instead, from new viewpoints
+(:func:`mono3r.eval.heldout.training_scenes`). With ``--attention``, also where the decoder's
+cross-attention looks: per decoder block, the share of tokens (with a ground-truth partner in
+the other view, :func:`mono3r.geometry.patch_correspondences`) whose head-averaged attention
+peaks on that partner, over all pairs and per bin of the true angle. Chance is ``1 / tokens`` (0.005 at 224).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import json
 import numpy as np
 import torch
 
-from mono3r.eval.heldout import heldout_scenes, network_images, relative_rotations
+from mono3r.eval.heldout import heldout_scenes, network_images, relative_rotations, training_scenes
 from mono3r.eval.metrics import rotation_angle_deg
 from mono3r.geometry import patch_correspondences
 from mono3r.geometry.pointmaps import depth_to_world
@@ -67,9 +68,10 @@ def main(argv=None) -> int:
     p.add_argument("--scenes", type=int, default=9)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--attention", action="store_true", help="also: does cross-attention find the partner token")
+    p.add_argument("--seen", action="store_true", help="training scenes (new viewpoints) instead of held-out ones")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
-    scenes = heldout_scenes(a.scenes, 4)
+    scenes = (training_scenes if a.seen else heldout_scenes)(a.scenes, 4)
     for ck in a.checkpoints:
         model = load_model(ck)
         rot, peaks = [], []
