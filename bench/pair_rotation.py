@@ -25,13 +25,13 @@ import torch
 
 from mono3r.eval.heldout import heldout_scenes, network_images, relative_rotations, training_scenes
 from mono3r.eval.metrics import rotation_angle_deg
-from mono3r.geometry import patch_correspondences
 from mono3r.geometry.pointmaps import depth_to_world
 from mono3r.models import PairwiseNet
 from mono3r.models.pairwise import cross_attention_scores
 from mono3r.multiview import make_pairs, run_pairs
 from mono3r.multiview.reconstruct import load_model
 from mono3r.train.losses import attention_match_loss
+from mono3r.train.stages import view_correspondences
 
 BINS = [(0, 10), (10, 30), (30, 60), (60, 180)]
 
@@ -45,11 +45,15 @@ def attention_peaks(net: PairwiseNet, views) -> list[tuple[float, list[float]]]:
     imgs = network_images(views)
     i, j = pairs[:, 0], pairs[:, 1]
     f64 = lambda a: torch.from_numpy(np.stack(a)).double()  # noqa: E731
-    world = f64([depth_to_world(v.depth, v.K, v.cam2world) for v in views])
-    depth, K, c2w = f64([v.depth for v in views]), f64([v.K for v in views]), f64([v.cam2world for v in views])
-    valid = torch.from_numpy(np.stack([v.valid for v in views]))
-    target, matched = patch_correspondences(
-        world[i], valid[i], torch.linalg.inv(c2w[j]), K[j], depth[j], valid[j], net.cfg.patch_size
+    batch = {
+        "pts3d": f64([depth_to_world(v.depth, v.K, v.cam2world) for v in views]),
+        "valid_mask": torch.from_numpy(np.stack([v.valid for v in views])),
+        "camera_pose": f64([v.cam2world for v in views]),
+        "camera_intrinsics": f64([v.K for v in views]),
+        "depthmap": f64([v.depth for v in views]),
+    }
+    target, matched = view_correspondences(
+        {k: t[i] for k, t in batch.items()}, {k: t[j] for k, t in batch.items()}, net.cfg.patch_size
     )
     with cross_attention_scores(net) as scores:
         net(imgs[i], imgs[j])

@@ -77,6 +77,21 @@ def gt_in_view1_frame(view1: dict, view2: dict) -> tuple[torch.Tensor, torch.Ten
     return out[0], out[1]
 
 
+def view_correspondences(a: dict, b: dict, patch: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`~mono3r.geometry.patch_correspondences` of view batch ``a``'s tokens in view batch
+    ``b``, both dicts in the training batches' layout (``pts3d`` world points, ``valid_mask``,
+    ``camera_pose`` cam2world, ``camera_intrinsics``, ``depthmap``); computed in float64."""
+    return patch_correspondences(
+        a["pts3d"].double(),
+        a["valid_mask"],
+        torch.linalg.inv(b["camera_pose"].double()),
+        b["camera_intrinsics"].double(),
+        b["depthmap"].double(),
+        b["valid_mask"],
+        patch,
+    )
+
+
 def decoder_blocks_and_heads(net: PairwiseNet, k: int) -> list[nn.Module]:
     """The last ``k`` decoder blocks of each view (``k = 0``: none), the decoder norm and both
     heads: what the paper fine-tunes of the pairwise branch."""
@@ -183,7 +198,7 @@ class PairwiseTask(Task):
         m1, m2 = v1["valid_mask"].to(device), v2["valid_mask"].to(device)
         loss = pair_loss(out.pts1, out.pts2, out.conf1, out.conf2, gt1.to(device), gt2.to(device), m1, m2)
         parts = {"pair": loss.item()}
-        if scores:
+        if matching:
             match, acc = self.match_loss(scores, v1, v2, device)
             loss = loss + self.spec.match_weight * match
             parts |= {"match": match.item(), "match_acc": acc.item()}
@@ -193,23 +208,8 @@ class PairwiseTask(Task):
         """Mean :func:`~mono3r.train.losses.attention_match_loss` over every decoder block and
         both directions (view 1's queries on view 2's tokens and the reverse), against the
         ground-truth token correspondences of the pair; and the mean peak accuracy."""
-        corr = []
-        for a, b in ((v1, v2), (v2, v1)):
-            w2c = torch.linalg.inv(b["camera_pose"].double())
-            corr.append(
-                tuple(
-                    t.to(device)
-                    for t in patch_correspondences(
-                        a["pts3d"].double(),
-                        a["valid_mask"],
-                        w2c,
-                        b["camera_intrinsics"].double(),
-                        b["depthmap"].double(),
-                        b["valid_mask"],
-                        self.model.cfg.patch_size,
-                    )
-                )
-            )
+        patch = self.model.cfg.patch_size
+        corr = [tuple(t.to(device) for t in view_correspondences(a, b, patch)) for a, b in ((v1, v2), (v2, v1))]
         terms = [attention_match_loss(logits, *corr[view]) for view, _, logits in scores]
         return torch.stack([t[0] for t in terms]).mean(), torch.stack([t[1] for t in terms]).mean()
 
