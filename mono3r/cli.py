@@ -226,8 +226,10 @@ def _cmd_train(args) -> int:
 
     from .checkpoints import load_monocular, load_pairwise
     from .data import DatasetMix, PairDataset, dust3r_dataset
-    from .models import Mono3R
+    from .models import MoGeV1, Mono3R, PairwiseNet
     from .train import FusionTask, Mono3RTask, MonocularTask, PairwiseTask, StageSpec, TrainConfig, train
+    from .train.stages import MINI_MONOCULAR, MINI_PAIRWISE
+    from .train.state import is_train_state, load_state_weights
 
     if args.fusion != "refine" and args.stage != "mono3r":
         raise ValueError("--fusion applies to --stage mono3r only (the paper's Variant 1 / 2 of that stage)")
@@ -242,27 +244,44 @@ def _cmd_train(args) -> int:
     )
     if args.match_weight and args.stage != "pairwise":
         raise ValueError("--match-weight applies to --stage pairwise only (it supervises its cross-attention)")
+
+    def stage_weights(path, kind):
+        """A checkpoint, or a training state's weights (``OUT/state.safetensors`` of a run of
+        that stage: its mini architecture, without the optimizer and position)."""
+        if not is_train_state(path):
+            return load_pairwise(path) if kind == "pairwise" else load_monocular(path)
+        model = PairwiseNet(MINI_PAIRWISE) if kind == "pairwise" else MoGeV1(**MINI_MONOCULAR)
+        return load_state_weights(path, model)
+
     if args.stage == "pairwise":
-        task = PairwiseTask(spec, load_pairwise(args.init) if args.init else None)
+        task = PairwiseTask(spec, stage_weights(args.init, "pairwise") if args.init else None)
         if args.train_decoder_blocks is not None and not args.init:
             raise ValueError("--train-decoder-blocks with --stage pairwise fine-tunes a trained network: give --init")
     elif args.stage == "monocular":
-        task = MonocularTask(spec, load_monocular(args.init) if args.init else None)
+        task = MonocularTask(spec, stage_weights(args.init, "monocular") if args.init else None)
     elif args.fusion != "refine":
         from .checkpoints.mono3r import load_fusion
 
         if args.init:
             task = FusionTask(spec, load_fusion(args.init))
         elif args.pairwise and args.monocular:
-            task = FusionTask(spec, load_pairwise(args.pairwise), load_monocular(args.monocular))
+            task = FusionTask(
+                spec, stage_weights(args.pairwise, "pairwise"), stage_weights(args.monocular, "monocular")
+            )
         else:
             raise ValueError(f"--fusion {args.fusion} needs --pairwise CKPT and --monocular CKPT (or --init VARIANT)")
     else:
         if args.init:
+            # --pairwise / --monocular beside --init replace that branch of the Mono3R model
+            # (e.g. a better monocular branch under a trained refiner)
             m = Mono3R.load(args.init)
-            task = Mono3RTask(spec, m.pairwise, m.monocular, m.refiner)
+            pairwise = stage_weights(args.pairwise, "pairwise") if args.pairwise else m.pairwise
+            monocular = stage_weights(args.monocular, "monocular") if args.monocular else m.monocular
+            task = Mono3RTask(spec, pairwise, monocular, m.refiner)
         elif args.pairwise and args.monocular:
-            task = Mono3RTask(spec, load_pairwise(args.pairwise), load_monocular(args.monocular))
+            task = Mono3RTask(
+                spec, stage_weights(args.pairwise, "pairwise"), stage_weights(args.monocular, "monocular")
+            )
         else:
             raise ValueError("--stage mono3r needs --pairwise CKPT and --monocular CKPT (or --init MONO3R)")
     res = (args.size, args.size)
@@ -585,11 +604,20 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", required=True, help="run folder: state, model, log, curves")
     tr.add_argument(
         "--init",
-        help="start from this checkpoint (pairwise: DUSt3R to fine-tune; monocular: MoGe; mono3r: Mono3R); "
+        help="start from this checkpoint (pairwise: DUSt3R to fine-tune; monocular: MoGe; mono3r: Mono3R) "
+        "or, for pairwise/monocular, from the weights of a run's state.safetensors; "
         "default: random init for pairwise/monocular",
     )
-    tr.add_argument("--pairwise", help="mono3r stage: trained pairwise checkpoint (DPT head)")
-    tr.add_argument("--monocular", help="mono3r stage: trained MoGe checkpoint (frozen)")
+    tr.add_argument(
+        "--pairwise",
+        help="mono3r stage: trained pairwise checkpoint (DPT head) or pairwise state.safetensors; "
+        "with --init: replaces its pairwise branch",
+    )
+    tr.add_argument(
+        "--monocular",
+        help="mono3r stage: trained MoGe checkpoint or monocular state.safetensors (frozen); "
+        "with --init: replaces its monocular branch",
+    )
     tr.add_argument("--refine-iters", type=_int_at_least(1), default=2, help="mono3r: refinement iterations N")
     tr.add_argument(
         "--refiner-width",

@@ -103,6 +103,46 @@ def test_baseline_stored_as_differences_from_the_shipped_model(fake_weights):
     save_file(stored, str(bad), metadata={"mono3r": json.dumps(header)})
     with pytest.raises(CheckpointError, match="shipped"):
         load_pairwise(bad)
+    # a new mono3r-mini under an old baseline: the shared tensors' digest no longer matches
+    with torch.no_grad():
+        model.pairwise.enc_norm.weight.add_(0.25)
+    from mono3r.checkpoints.mono3r import save_mono3r
+
+    save_mono3r(model, folder / "mono3r-mini.safetensors", dtype=torch.float16)
+    with pytest.raises(CheckpointError, match="shared tensors have changed"):
+        load_pairwise("dust3r-mini")
+
+
+def test_ship_keeps_the_baseline_the_same_network_under_a_new_model(fake_weights, tmp_path):
+    from mono3r.train.ship import ship
+
+    folder, model = fake_weights
+    net = load_pairwise(tiny_checkpoints()["pairwise"])
+    with torch.no_grad():
+        net.downstream_head1.dpt.head[0].weight.add_(0.5)
+    base = {"name": "mono3r-mini", "prefix": "pairwise."}
+    save_ours(folder / "dust3r-mini.safetensors", net, "pairwise", net.cfg.to_dict(), {"r": 1}, torch.float16, base)
+    before = load_pairwise("dust3r-mini").state_dict()
+    runs = {}
+    for stage in ("pairwise", "monocular", "mono3r", "mono3r_more"):
+        run = runs[stage] = tmp_path / stage
+        run.mkdir()
+        position = {"step": 10, "epoch": 0, "batch": 10}
+        info = {"position": position, "stage": {"stage": stage.split("_")[0]}, "batch_size": 2, "world_size": 1}
+        (run / "run.json").write_text(json.dumps(info))
+        (run / "log.jsonl").write_text(json.dumps({"step": 10, "loss": 0.5, "time_s": 60.0}) + "\n")
+    with torch.no_grad():  # the new model: another encoder and refiner
+        model.pairwise.enc_norm.weight.add_(0.25)
+        model.refiner.delta_head[-1].weight.add_(1e-3)
+    model.save(runs["mono3r_more"] / "model.safetensors")
+    res = ship(runs["pairwise"], runs["monocular"], [runs["mono3r"], runs["mono3r_more"]], out=folder)
+    assert res["dust3r-mini"] == {"r": 1}  # kept with its recipe
+    after = load_pairwise("dust3r-mini").state_dict()
+    assert all(torch.equal(after[k], v) for k, v in before.items())  # the same network, re-based
+    mono3r = res["mono3r-mini"]["stages"]["mono3r"]
+    assert (mono3r["steps"], mono3r["pairs_seen"], mono3r["wall_time_s"], len(mono3r["stretches"])) == (20, 40, 120, 2)
+    shipped = Mono3R.pretrained()
+    assert torch.equal(shipped.refiner.delta_head[-1].weight, model.refiner.delta_head[-1].weight.half().float())
 
 
 def test_untrained_refiner_is_labelled_pairwise_only(scene_dir):

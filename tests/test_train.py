@@ -15,6 +15,7 @@ import torch
 from conftest import REPO_ROOT, parity_file, tiny_checkpoints
 
 from mono3r.checkpoints import load_monocular, load_pairwise
+from mono3r.checkpoints.errors import CheckpointError
 from mono3r.data import DatasetMix, PairDataset, write_dataset
 from mono3r.train import (
     MINI_MONOCULAR,
@@ -396,3 +397,54 @@ def test_match_weight_adds_a_cross_attention_loss_that_reaches_the_decoder(data,
     args = ["train", "--data", str(data), "--out", str(tmp_path / "r"), "--steps", "1", "--match-weight", "0.1"]
     assert main(args + ["--stage", "monocular"]) == 2
     assert "--match-weight applies to --stage pairwise only" in capsys.readouterr().err
+
+
+def test_a_training_state_starts_a_new_run_from_its_weights(data, tmp_path):
+    from mono3r.cli import main
+    from mono3r.models import MoGeV1
+    from mono3r.train.state import is_train_state, load_state_weights
+
+    first, second = tmp_path / "first", tmp_path / "second"
+    args = ["train", "--stage", "monocular", "--data", str(data), "--size", "28", "--batch-size", "1", "--quiet"]
+    assert main(args + ["--out", str(first), "--steps", "1"]) == 0
+    state = first / "state.safetensors"
+    assert is_train_state(state) and not is_train_state(first / "model.safetensors")
+    assert not is_train_state(first / "log.jsonl")  # not safetensors at all: no error, just False
+    trained = load_state_weights(state, MoGeV1(**MINI_MONOCULAR)).state_dict()
+    exported = load_monocular(first / "model.safetensors").state_dict()
+    assert all(torch.equal(trained[k], v) for k, v in exported.items())
+    # --init STATE: the new run starts from those weights (a tiny step keeps it near them),
+    # with its own optimizer, position and log
+    assert main(args + ["--out", str(second), "--steps", "1", "--init", str(state), "--lr", "1e-7"]) == 0
+    after = load_monocular(second / "model.safetensors").state_dict()
+    fresh = MoGeV1(**MINI_MONOCULAR).state_dict()
+    k = next(k for k in after if k.endswith("weight") and after[k].ndim > 1)
+    assert (after[k] - trained[k]).abs().max() < 1e-4 < (fresh[k] - trained[k]).abs().max()
+    assert json.loads((second / "run.json").read_text())["position"]["step"] == 1
+    with pytest.raises(CheckpointError, match="not a mono3r training state"):
+        load_state_weights(first / "model.safetensors", MoGeV1(**MINI_MONOCULAR))
+
+
+def test_mono3r_init_with_another_monocular_branch(data, tmp_path):
+    from mono3r.checkpoints.moge import save_monocular
+    from mono3r.cli import main
+    from mono3r.models import Mono3R
+
+    task = _mono3r_task()
+    task.export(tmp_path / "m.safetensors")
+    other = load_monocular(tiny_checkpoints()["monocular"])
+    with torch.no_grad():
+        for p in other.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    save_monocular(other, tmp_path / "other.safetensors")
+    out = tmp_path / "run"
+    args = ["train", "--stage", "mono3r", "--data", str(data), "--size", "32", "--batch-size", "2", "--quiet"]
+    args += ["--init", str(tmp_path / "m.safetensors"), "--monocular", str(tmp_path / "other.safetensors")]
+    assert main(args + ["--out", str(out), "--steps", "1", "--trainable", "refiner"]) == 0
+    got = Mono3R.load(out / "model.safetensors")
+    ref = other.state_dict()
+    assert all(torch.equal(v, ref[k]) for k, v in got.monocular.state_dict().items())  # swapped in, frozen
+    base = task.model.pairwise.state_dict()
+    assert all(torch.equal(v, base[k]) for k, v in got.pairwise.state_dict().items())  # Opt.2: untouched
+    moved = [k for k, v in got.refiner.state_dict().items() if not torch.equal(v, task.model.refiner.state_dict()[k])]
+    assert moved  # the refiner it started from was trained on

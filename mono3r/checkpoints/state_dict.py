@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import hashlib
 import json
 import os
 import tempfile
@@ -210,7 +211,7 @@ def save_ours(
         # Store only the tensors that differ from the shipped base model's (see _with_base).
         ref, _ = read_safetensors(_base_file(path, base), base["prefix"])
         tensors = {k: v for k, v in tensors.items() if k not in ref or not torch.equal(ref[k].to(v.dtype), v)}
-        info["base"] = base
+        info["base"] = {**base, "sha256": _shared_digest(ref, tensors)}
     meta = {OUR_FORMAT_KEY: json.dumps(info)}
     return atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=meta))
 
@@ -252,8 +253,25 @@ def _with_base(path, base, prefix: str | None, tensors: dict) -> dict:
     """A file that stores only what differs from a shipped model: ``base = {"name", "prefix"}``
     names a shipped checkpoint (nothing else: a file never points at arbitrary paths) and the
     prefix of its tensors this file builds on; this file's own tensors take precedence."""
-    base_tensors, _ = read_safetensors(_base_file(path, base), base["prefix"] + (prefix or ""))
+    base_file = _base_file(path, base)
+    base_tensors, _ = read_safetensors(base_file, base["prefix"] + (prefix or ""))
+    if prefix is None and "sha256" in base and _shared_digest(base_tensors, tensors) != base["sha256"]:
+        raise CheckpointError(
+            path,
+            f"it builds on {base['name']} ({base_file}), whose shared tensors have changed since it was "
+            "written; re-ship both together (python -m mono3r.train.ship)",
+        )
     return {**base_tensors, **tensors}
+
+
+def _shared_digest(base_tensors: dict, own: dict) -> str:
+    """SHA-256 of the base tensors a file takes over (names and bytes, sorted by name)."""
+    h = hashlib.sha256()
+    for k in sorted(set(base_tensors) - set(own)):
+        t = base_tensors[k].detach().cpu().contiguous()
+        h.update(k.encode() + str(t.dtype).encode() + str(tuple(t.shape)).encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
 
 
 def _base_file(path, base) -> Path:

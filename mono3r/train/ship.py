@@ -1,13 +1,14 @@
 """Package trained runs as the shipped models (``mono3r/weights/``), with their recipe.
 
-    python -m mono3r.train.ship --pairwise-run RUN --monocular-run RUN --mono3r-run RUN \\
-        [--dust3r-run RUN] [--out mono3r/weights]
+    python -m mono3r.train.ship --pairwise-run RUN --monocular-run RUN [--monocular-run RUN ...] \\
+        --mono3r-run RUN [--mono3r-run RUN ...] [--dust3r-run RUN] [--out mono3r/weights]
 
 ``mono3r-mini.safetensors``: the ``mono3r`` stage's model (all parts) in float16, its header's
 ``recipe`` summarising every stage's run (steps, pairs seen, wall time, final losses, data).
 ``dust3r-mini.safetensors``: the fair baseline's pairwise network, stored as the tensors that
 differ from mono3r-mini's pairwise branch (the frozen encoder and first decoder blocks are
-shared), so both fit the package budget.
+shared), so both fit the package budget; a digest of the shared tensors in its header makes
+loading it against another mono3r-mini fail loudly.
 """
 
 from __future__ import annotations
@@ -51,24 +52,48 @@ def _segments(log: list[dict]) -> list[float]:
     return [*total, prev]
 
 
+def stage_summary(runs: list) -> dict:
+    """One stage's summary from its runs in order, each started from the previous one's weights
+    (``--init``), so their steps, pairs and wall times add up."""
+    parts = [run_summary(Path(r)) for r in runs]
+    if len(parts) == 1:
+        return parts[0]
+    return {
+        "stage": parts[-1]["stage"],
+        "steps": sum(p["steps"] for p in parts),
+        "pairs_seen": sum(p["pairs_seen"] for p in parts),
+        "wall_time_s": round(sum(p["wall_time_s"] for p in parts), 1),
+        "final": parts[-1]["final"],
+        "stretches": parts,
+    }
+
+
+def _runs(arg) -> list:
+    return [arg] if isinstance(arg, (str, Path)) else list(arg)
+
+
 def ship(
     pairwise_run, monocular_run, mono3r_run, dust3r_run=None, out=WEIGHTS_DIR, data: str = "", hardware: str = ""
 ) -> dict:
+    """Write ``mono3r-mini`` (from the last ``mono3r_run``) and, from ``dust3r_run``, ``dust3r-mini``.
+    Each ``*_run`` is a run folder or a list of them (stretches, see :func:`stage_summary`).
+    Without ``dust3r_run`` an existing ``dust3r-mini`` in ``out`` is kept: its weights are
+    re-stored against the new ``mono3r-mini`` so that it stays the same network."""
     from ..checkpoints.dust3r import load_pairwise
     from ..checkpoints.mono3r import save_mono3r
+    from ..checkpoints.state_dict import ours_recipe
     from ..models import Mono3R
 
     out = Path(out)
-    runs = {"pairwise": pairwise_run, "monocular": monocular_run, "mono3r": mono3r_run}
+    runs = {"pairwise": _runs(pairwise_run), "monocular": _runs(monocular_run), "mono3r": _runs(mono3r_run)}
     recipe = {
         "name": "mono3r-mini",
         "trained_on": data or "mono3r.data.synthetic scenes, seeds in the train split only",
         "hardware": hardware or f"{platform.machine()} CPU, {torch.get_num_threads()} threads",
-        "stages": {k: run_summary(Path(v)) for k, v in runs.items()},
+        "stages": {k: stage_summary(v) for k, v in runs.items()},
     }
-    model = Mono3R.load(Path(mono3r_run) / "model.safetensors")
-    save_mono3r(model, out / "mono3r-mini.safetensors", recipe=recipe, dtype=torch.float16)
-    result = {"mono3r-mini": recipe}
+    model = Mono3R.load(Path(runs["mono3r"][-1]) / "model.safetensors")
+    baseline = out / "dust3r-mini.safetensors"
     if dust3r_run is not None:
         net = load_pairwise(Path(dust3r_run) / "model.safetensors")
         base_recipe = {
@@ -76,8 +101,15 @@ def ship(
             "fair_baseline_of": "mono3r-mini: same pairwise pretraining, same fine-tuning steps, no monocular branch",
             "stages": {"pairwise": recipe["stages"]["pairwise"], "finetune": run_summary(Path(dust3r_run))},
         }
+    elif baseline.is_file():  # read before mono3r-mini, which it builds on, is replaced
+        net, base_recipe = load_pairwise(baseline), ours_recipe(baseline)
+    else:
+        net = None
+    save_mono3r(model, out / "mono3r-mini.safetensors", recipe=recipe, dtype=torch.float16)
+    result = {"mono3r-mini": recipe}
+    if net is not None:
         save_ours(
-            out / "dust3r-mini.safetensors",
+            baseline,
             net,
             "pairwise",
             net.cfg.to_dict(),
@@ -92,8 +124,10 @@ def ship(
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--pairwise-run", required=True)
-    p.add_argument("--monocular-run", required=True)
-    p.add_argument("--mono3r-run", required=True)
+    p.add_argument(
+        "--monocular-run", required=True, action="append", help="repeat for stretches, each --init from the last"
+    )
+    p.add_argument("--mono3r-run", required=True, action="append", help="repeat as --monocular-run")
     p.add_argument("--dust3r-run")
     p.add_argument("--data", default="", help="one line describing the training data")
     p.add_argument("--hardware", default="", help="one line describing where and in what precision it trained")

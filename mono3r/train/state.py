@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 from torch import nn
 
@@ -48,6 +49,36 @@ def save_train_state(path, model: nn.Module, opt: torch.optim.Optimizer, pos: Po
     return atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=meta))
 
 
+def is_train_state(path) -> bool:
+    """Whether ``path`` is a training state (a safetensors file with the ``mono3r_train`` header)."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return HEADER_KEY in (f.metadata() or {})
+    except (SafetensorError, OSError, ValueError):  # not safetensors: the checkpoint readers say why
+        return False
+
+
+def load_state_weights(path, model: nn.Module) -> nn.Module:
+    """Load only the model tensors of the training state ``path`` into ``model`` (strict), for
+    starting a new run from another run's weights; its optimizer, position and RNG are ignored."""
+    tensors, meta = read_safetensors(path)
+    if HEADER_KEY not in meta:
+        raise CheckpointError(path, "not a mono3r training state (no mono3r_train header)")
+    _load_model_tensors(path, model, tensors)
+    return model
+
+
+def _load_model_tensors(path, model: nn.Module, tensors: dict) -> None:
+    model_state = {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")}
+    for alias, canon in alias_groups(model).items():
+        if canon in model_state:
+            model_state[alias] = model_state[canon]
+    try:
+        model.load_state_dict(model_state, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(path, f"model tensors do not fit this run's model: {str(e)[:400]}") from None
+
+
 def load_train_state(path, model: nn.Module, opt: torch.optim.Optimizer, config: dict | None = None) -> Position:
     """Restore ``model``, ``opt`` and the torch RNG in place from ``path``; returns the position.
 
@@ -68,15 +99,7 @@ def load_train_state(path, model: nn.Module, opt: torch.optim.Optimizer, config:
         if diff:
             shown = ", ".join(f"{k}: saved {a!r}, now {b!r}" for k, (a, b) in sorted(diff.items())[:6])
             raise CheckpointError(path, f"was written by a run with other settings ({shown}); use another --out")
-    model_state = {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")}
-    aliases = alias_groups(model)
-    for alias, canon in aliases.items():
-        if canon in model_state:
-            model_state[alias] = model_state[canon]
-    try:
-        model.load_state_dict(model_state, strict=True)
-    except RuntimeError as e:
-        raise CheckpointError(path, f"model tensors do not fit this run's model: {str(e)[:400]}") from None
+    _load_model_tensors(path, model, tensors)
     state: dict[int, dict] = {}
     for k, v in tensors.items():
         if k.startswith("optim."):
