@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import PIL.Image
+import torch
 from conftest import REPO_ROOT, tiny_checkpoint_args
 
 from mono3r.cli import main
@@ -22,7 +23,14 @@ def test_two_processes_reconstruct_like_one(tmp_path):
         img = np.stack([np.sin(xx / 6 + k) * 120 + 128, np.cos(yy / 5 - k) * 120 + 128, (xx * 3 + yy + k) % 255], -1)
         PIL.Image.fromarray(img.astype(np.uint8)).save(src / f"im{k}.png")
     args = ["reconstruct", str(src), *tiny_checkpoint_args(), "--size", "64", "--iters", "3", "--quiet"]
-    assert main([*args, "--out", str(tmp_path / "one"), "--min-conf", "1"]) == 0
+    # the reference on one thread, as each rank runs (OMP_NUM_THREADS=1): the thread count changes
+    # float summation order, which the alignment's iterations carry to ~1e-5 in the cameras
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        assert main([*args, "--out", str(tmp_path / "one"), "--min-conf", "1"]) == 0
+    finally:
+        torch.set_num_threads(threads)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO_ROOT)}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
     cmd += ["-m", "mono3r.cli", *args, "--out", str(tmp_path / "two"), "--min-conf", "1"]
