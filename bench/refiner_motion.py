@@ -11,7 +11,9 @@ line with the means over pairs of:
 - ``net_shift``: ``|mean(P^N - P^0) of view k - mean(P^N - P^0) of view 0|`` over pixels with true
   geometry, divided by view k's median depth. A rigid shift of one view against the other is what
   moves the relative translation that global alignment reads off the pair; outdoor cameras
-  translate by a few percent of the scene depth, so a shift of that size turns the direction.
+  translate by a few percent of the scene depth, so a shift of that size turns the direction;
+- ``rel_scale``: ``|log|`` of how much the refinement scales view k's distances from view 0's
+  camera against how much it scales view 0's (median ratios ``|P^N| / |P^0|``).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from mono3r.models import Mono3R
 
 @torch.no_grad()
 def motion(model: Mono3R, scenes) -> dict:
-    rec = {k: [] for k in ("move_valid", "move_sky", "conf_valid", "conf_sky", "net_shift")}
+    rec = {k: [] for k in ("move_valid", "move_sky", "conf_valid", "conf_sky", "net_shift", "rel_scale")}
     for views in scenes:
         img = network_images(views)
         n = len(views) - 1
@@ -47,6 +49,10 @@ def motion(model: Mono3R, scenes) -> dict:
             shift_0 = (an[k] - a0[k]).numpy()[views[0].valid].mean(0)
             depth = np.median(b0[k].numpy()[valid][:, 2])
             rec["net_shift"].append(float(np.linalg.norm(shift_k - shift_0) / abs(depth)))
+            # how the refinement rescales view k against view 0 (distances from view 0's camera)
+            grow_k = np.median(bn[k].norm(dim=-1).numpy()[valid] / b0[k].norm(dim=-1).numpy()[valid])
+            grow_0 = np.median(an[k].norm(dim=-1).numpy()[views[0].valid] / a0[k].norm(dim=-1).numpy()[views[0].valid])
+            rec["rel_scale"].append(float(abs(np.log(grow_k / grow_0))))
     return {k: round(float(np.mean(v)), 4) if v else None for k, v in rec.items()} | {"pairs": len(rec["net_shift"])}
 
 
