@@ -28,6 +28,15 @@ from mono3r.eval.heldout import KINDS, heldout_scenes, network_images
 from mono3r.models import Mono3R
 
 
+def _change(p0: torch.Tensor, pn: torch.Tensor, valid: np.ndarray):
+    """One view's refinement ``p0 -> pn`` (H, W, 3): per pixel ``|pn - p0| / |p0|``, the mean
+    update over ``valid`` pixels, and the median growth ``|pn| / |p0|`` there."""
+    rel = ((pn - p0).norm(dim=-1) / p0.norm(dim=-1).clamp_min(1e-9)).numpy()
+    shift = (pn - p0).numpy()[valid].mean(0)
+    grow = np.median(pn.norm(dim=-1).numpy()[valid] / p0.norm(dim=-1).numpy()[valid])
+    return rel, shift, grow
+
+
 @torch.no_grad()
 def motion(model: Mono3R, scenes) -> dict:
     rec = {k: [] for k in ("move_valid", "move_sky", "conf_valid", "conf_sky", "net_shift", "rel_scale")}
@@ -38,20 +47,17 @@ def motion(model: Mono3R, scenes) -> dict:
         (a0, b0), (an, bn) = out.iterates[0], out.iterates[-1]
         for k, view in enumerate(views[1:]):
             valid, sky = view.valid, ~view.valid
-            rel = ((bn[k] - b0[k]).norm(dim=-1) / b0[k].norm(dim=-1).clamp_min(1e-9)).numpy()
+            rel, shift_k, grow_k = _change(b0[k], bn[k], valid)
+            _, shift_0, grow_0 = _change(a0[k], an[k], views[0].valid)
             conf = out.conf2[k].numpy()
             rec["move_valid"].append(np.median(rel[valid]))
             rec["conf_valid"].append(np.median(conf[valid]))
             if sky.any():
                 rec["move_sky"].append(np.median(rel[sky]))
                 rec["conf_sky"].append(np.median(conf[sky]))
-            shift_k = (bn[k] - b0[k]).numpy()[valid].mean(0)
-            shift_0 = (an[k] - a0[k]).numpy()[views[0].valid].mean(0)
             depth = np.median(b0[k].numpy()[valid][:, 2])
             rec["net_shift"].append(float(np.linalg.norm(shift_k - shift_0) / abs(depth)))
             # how the refinement rescales view k against view 0 (distances from view 0's camera)
-            grow_k = np.median(bn[k].norm(dim=-1).numpy()[valid] / b0[k].norm(dim=-1).numpy()[valid])
-            grow_0 = np.median(an[k].norm(dim=-1).numpy()[views[0].valid] / a0[k].norm(dim=-1).numpy()[views[0].valid])
             rec["rel_scale"].append(float(abs(np.log(grow_k / grow_0))))
     return {k: round(float(np.mean(v)), 4) if v else None for k, v in rec.items()} | {"pairs": len(rec["net_shift"])}
 

@@ -12,6 +12,7 @@ refinement off, and prints the summary. A probe of a fix, not a shipped behaviou
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -62,7 +63,7 @@ def main(argv=None) -> int:
         shard=parse_shard(a.shard),
         progress=False,
     )
-    print((__import__("pathlib").Path(a.out) / "summary.md").read_text())
+    print((Path(a.out) / "summary.md").read_text())
     print(f"total {s['total_time_s']:.1f} s")
     return 0
 
