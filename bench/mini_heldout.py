@@ -79,14 +79,15 @@ def main() -> None:
         seen = training_scenes(a.seen, 4)
         r["monocular_seen_scenes"] = evaluate_monocular(model.monocular, seen)
         r["pairwise_P0_seen_scenes"] = evaluate_pairs(model.pairwise, seen)
-    r["multiview"] = evaluate_multiview(model, seqs)
+    if seqs:  # --sequences 0: the per-branch figures alone
+        r["multiview"] = evaluate_multiview(model, seqs)
     r["examples_max_rot_deg"] = _examples(a.checkpoint)
     report[a.checkpoint] = r
     if a.baseline != "none":
         net = load_pairwise(a.baseline)
         report[a.baseline] = {
             "pairwise": evaluate_pairs(net, scenes),
-            "multiview": evaluate_multiview(net, seqs),
+            **({"multiview": evaluate_multiview(net, seqs)} if seqs else {}),
             "examples_max_rot_deg": _examples(a.baseline),
         }
     for name, r in report.items():

@@ -241,6 +241,7 @@ def _cmd_train(args) -> int:
         fusion=args.fusion,
         refiner_width=args.refiner_width,
         match_weight=args.match_weight,
+        refiner_anchor=args.refiner_anchor,
     )
     if args.match_weight and args.stage != "pairwise":
         raise ValueError("--match-weight applies to --stage pairwise only (it supervises its cross-attention)")
@@ -625,6 +626,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         help="mono3r: a new refiner's condition-encoder, point-encoder and head widths as a multiple of the "
         "defaults (96, 64, 128), for capacity ablations",
+    )
+    tr.add_argument(
+        "--refiner-anchor",
+        choices=("none", "sim3"),  # models.refine.ANCHORS (not imported here: it pulls in torch)
+        default="none",
+        help="mono3r: 'sim3' maps every refined iterate back onto P^0 by its best similarity, so refinement "
+        "reshapes a view without moving, turning or rescaling it within the pair (ours; 'none': the paper)",
     )
     tr.add_argument(
         "--match-weight",

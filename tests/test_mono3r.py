@@ -328,3 +328,79 @@ def test_refiner_equals_its_plain_definition():
         plain = _naive_refiner(ref, **x)
     for a, b in zip(ours, plain, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+def test_anchor_to_takes_out_exactly_the_similarity():
+    from mono3r.geometry.rotation import rotvec_to_matrix
+    from mono3r.geometry.sim3 import Sim3
+    from mono3r.models.refine import anchor_to
+
+    g = torch.Generator().manual_seed(0)
+    target = torch.randn(2, 8, 8, 3, generator=g, dtype=torch.float64) + torch.tensor([0, 0, 5.0], dtype=torch.float64)
+    w = torch.rand(2, 64, generator=g, dtype=torch.float64)
+    sim = Sim3(
+        torch.tensor([1.7, 0.6], dtype=torch.float64),
+        rotvec_to_matrix(torch.tensor([[0.1, -0.2, 0.3], [-0.6, 0.5, 0.7]], dtype=torch.float64)),
+        torch.tensor([[1.0, -2, 3], [0, 0.5, -1]], dtype=torch.float64),
+    )
+    torch.testing.assert_close(anchor_to(sim.apply(target), target, w), target, rtol=0, atol=1e-6)
+    # A change of shape survives; the pose and scale it came with do not: fitting the result
+    # back to the target gives the identity.
+    bumped = target + 0.3 * torch.randn(target.shape, generator=g, dtype=torch.float64)
+    out = anchor_to(sim.apply(bumped), target, w)
+    fit = umeyama(out.reshape(2, -1, 3), target.reshape(2, -1, 3), w)
+    torch.testing.assert_close(fit.s, torch.ones(2, dtype=torch.float64), rtol=0, atol=1e-6)
+    torch.testing.assert_close(fit.R, torch.eye(3, dtype=torch.float64).expand(2, 3, 3), rtol=0, atol=1e-6)
+    torch.testing.assert_close(fit.t, torch.zeros(2, 3, dtype=torch.float64), rtol=0, atol=1e-6)
+    assert (out - target).abs().max() > 0.1
+    torch.testing.assert_close(out, anchor_to(bumped, target, w), rtol=0, atol=1e-6)
+
+
+def test_sim3_anchor_keeps_each_view_in_place():
+    """With ``anchor="sim3"`` every iterate keeps P^0's pose and scale (the weighted Umeyama fit of
+    the iterate to P^0 is the identity) while still being reshaped; ``"none"`` moves the view."""
+    torch.manual_seed(0)
+    cfg = dict(pair_dim=16, mono_dim=64, cond_dim=16, point_dim=8, head_dim=16)
+    free, anchored = Refiner(RefinerConfig(**cfg)), Refiner(RefinerConfig(**cfg, anchor="sim3"))
+    x = _refiner_inputs()
+    assert torch.equal(anchored(**x)[-1], x["pts"])  # identity at init: no fit, bit-exact
+    _perturb(free)
+    anchored.load_state_dict(free.state_dict())
+    w = x["conf"] * (torch.rand(x["conf"].shape) > 0.3)  # some pixels without a monocular point
+    with torch.no_grad():
+        out_free = free(**x, anchor_weight=w)
+        out = anchored(**x, anchor_weight=w)
+    flat = lambda t: t.reshape(2, -1, 3)  # noqa: E731
+    for it in out:
+        fit = umeyama(flat(it), flat(x["pts"]), w.reshape(2, -1))
+        torch.testing.assert_close(fit.s, torch.ones(2), rtol=0, atol=1e-4)
+        torch.testing.assert_close(fit.R, torch.eye(3).expand(2, 3, 3), rtol=0, atol=1e-4)
+        assert (it - x["pts"]).abs().max() > 1e-2  # still reshaped
+    loose = umeyama(flat(out_free[-1]), flat(x["pts"]), w.reshape(2, -1))
+    assert (loose.s - 1).abs().max() > 1e-3 or (loose.t.abs().max() > 1e-2)  # the free one moves the view
+    # Gradients flow through the fit.
+    anchored.zero_grad()
+    anchored(**x, anchor_weight=w)[-1].square().mean().backward()
+    assert anchored.delta_head[-1].weight.grad.abs().sum() > 0
+
+
+def test_anchor_is_validated_and_stored(model, tmp_path):
+    from mono3r.checkpoints import CheckpointError
+    from mono3r.checkpoints.state_dict import read_ours, save_ours
+
+    with pytest.raises(ValueError, match="anchor='rigid'"):
+        RefinerConfig(anchor="rigid")
+    model.refiner.cfg.anchor = "sim3"
+    try:
+        path = model.save(tmp_path / "anchored.safetensors")
+    finally:
+        model.refiner.cfg.anchor = "none"
+    assert Mono3R.load(path).refiner.cfg.anchor == "sim3"
+    kind, config, _ = read_ours(path)
+    config["refiner"].pop("anchor")  # a file written before the option: the paper's refinement
+    old = save_ours(tmp_path / "old.safetensors", model, kind, config)
+    assert Mono3R.load(old).refiner.cfg.anchor == "none"
+    config["refiner"]["anchor"] = "rigid"
+    bad = save_ours(tmp_path / "bad.safetensors", model, kind, config)
+    with pytest.raises(CheckpointError, match="anchor"):
+        Mono3R.load(bad)

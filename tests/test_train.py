@@ -448,3 +448,24 @@ def test_mono3r_init_with_another_monocular_branch(data, tmp_path):
     assert all(torch.equal(v, base[k]) for k, v in got.pairwise.state_dict().items())  # Opt.2: untouched
     moved = [k for k, v in got.refiner.state_dict().items() if not torch.equal(v, task.model.refiner.state_dict()[k])]
     assert moved  # the refiner it started from was trained on
+
+
+def test_refiner_anchor_is_set_by_the_stage_and_stored(data, tmp_path):
+    from mono3r.cli import main
+    from mono3r.models import Mono3R
+
+    task = _mono3r_task()
+    assert task.model.refiner.cfg.anchor == "none"  # the paper's refinement by default
+    task.export(tmp_path / "m.safetensors")
+    out = tmp_path / "run"
+    args = ["train", "--stage", "mono3r", "--data", str(data), "--size", "32", "--batch-size", "2", "--quiet"]
+    args += ["--init", str(tmp_path / "m.safetensors"), "--trainable", "refiner", "--out", str(out), "--steps", "2"]
+    assert main(args + ["--refiner-anchor", "sim3"]) == 0
+    got = Mono3R.load(out / "model.safetensors")
+    assert got.refiner.cfg.anchor == "sim3" and not got.refiner.is_identity()
+    assert json.loads((out / "run.json").read_text())["stage"]["refiner_anchor"] == "sim3"
+    assert StageSpec("mono3r").to_dict() == StageSpec("mono3r", refiner_anchor="none").to_dict()  # old states resume
+    with pytest.raises(ValueError, match="anchor='rigid'"):
+        _mono3r_task(refiner_anchor="rigid")
+    with pytest.raises(SystemExit):
+        main(args + ["--refiner-anchor", "rigid"])  # argparse: not a choice

@@ -111,7 +111,7 @@ def _describe_ours(path) -> CheckpointInfo:
             "pairwise": pw.architecture,
             "monocular": mono.architecture,
             "refiner": f"ConvGRU hidden {rcfg.mono_dim}, cond {rcfg.cond_dim}, stride {rcfg.stride}, {rcfg.iters} "
-            f"iterations ({n_ref:,} parameters)",
+            f"iterations, anchor {rcfg.anchor} ({n_ref:,} parameters)",
         }
         n = pw.num_parameters + mono.num_parameters + n_ref
         return CheckpointInfo(fmt_name, "Mono3R (pairwise + monocular + refiner)", "Mono3R", n, details)

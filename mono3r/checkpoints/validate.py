@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from ..models.refine import ANCHORS
 from .errors import CheckpointError
 
 MAX_WIDTH = 16384  # channels, embedding widths, image sizes
@@ -234,6 +235,7 @@ REFINER_FIELDS = Mapping(
         "head_dim": WIDTH,
         "stride": Int(1, 64),
         "iters": Int(1, 64),
+        "anchor": Str(ANCHORS),
     }
 )
 

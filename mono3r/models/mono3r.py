@@ -228,13 +228,14 @@ def decode_and_refine(
     out = pairwise.decode(c1.encoding, c2.encoding, feature_dtype=refiner.dtype)
     p1, p2 = out.pts1, out.pts2
     b = p1.shape[0]
-    sims, aligned = [], []
+    sims, aligned, weights = [], [], []
     for pts, conf, c in ((p1, out.conf1, c1), (p2, out.conf2, c2)):
         wgt = conf.detach() * c.mono.valid.to(conf.dtype)
         sim = umeyama(c.mono.points.reshape(b, -1, 3), pts.detach().reshape(b, -1, 3), wgt.reshape(b, -1))
         m = sim.apply(c.mono.points)
         aligned.append(torch.where(c.mono.valid[..., None], m, torch.zeros_like(m)))
         sims.append(sim)
+        weights.append(wgt)
     scale = Refiner.pair_scale(p1.detach(), p2.detach())
     flags = torch.cat([torch.ones(b, dtype=torch.bool), torch.zeros(b, dtype=torch.bool)]).to(p1.device)
     refined = refiner(
@@ -247,6 +248,7 @@ def decode_and_refine(
         is_ref_view=flags,
         scale=torch.cat([scale, scale]),
         iters=iters,
+        anchor_weight=torch.cat(weights),  # sky and other pixels without a monocular point do not count
     )
     iterates = [(p1, p2)] + [(r[:b], r[b:]) for r in refined]
     return Mono3ROutput(

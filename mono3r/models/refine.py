@@ -21,6 +21,14 @@ Choices where the paper is silent (each needed for the method to work as describ
 - **Views.** One module serves both views (weights shared); a constant channel tells the
   reference view (1) from the other (0).
 
+One option is ours, not the paper's (``RefinerConfig.anchor``, default ``"none"``: the paper's
+refinement). With ``"sim3"`` every iterate is mapped back onto ``P^0`` by the similarity that
+fits it best (confidence-weighted Umeyama, the weights the monocular alignment uses): the
+refinement may reshape a view but not move, turn or rescale it within the pair, so the relative
+pose that global alignment reads off the pair stays the pairwise branch's. Measured reason: a
+refiner guided by a monocular branch it was not trained with moved view 2 as a whole by 6 % of
+its depth and rescaled it by 3 %, which broke outdoor cameras (``bench/refiner_motion.py``).
+
 Shapes: pointmaps ``(B, H, W, 3)``; features ``(B, C, H, W)``; conf/masks ``(B, H, W)``;
 images ``(B, 3, H, W)`` in ``[-1, 1]``. ``H, W`` must be multiples of ``stride``.
 """
@@ -34,6 +42,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..geometry.sim3 import umeyama
+
+ANCHORS = ("none", "sim3")
+
 
 @dataclass
 class RefinerConfig:
@@ -44,6 +56,11 @@ class RefinerConfig:
     head_dim: int = 128
     stride: int = 4
     iters: int = 2
+    anchor: str = "none"  # "none" (the paper) or "sim3": see the module docstring
+
+    def __post_init__(self):
+        if self.anchor not in ANCHORS:
+            raise ValueError(f"anchor={self.anchor!r}: expected one of {ANCHORS}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -164,10 +181,13 @@ class Refiner(nn.Module):
         is_ref_view: torch.Tensor,
         scale: torch.Tensor,
         iters: int | None = None,
+        anchor_weight: torch.Tensor | None = None,
     ) -> list[torch.Tensor]:
         """Refine one batch of views; returns ``[P^1, ..., P^N]`` each ``(B, H, W, 3)``.
 
         ``scale (B,)`` is the pair's normaliser (see ``pair_scale``); ``is_ref_view (B,)`` bool.
+        ``anchor_weight (B, H, W)``: the per-pixel weights of the ``"sim3"`` anchor fit (default
+        ``conf``); unused with ``anchor="none"``.
         The two feature maps may also be given as sequences of batch chunks (e.g. one per
         view of a pair): they are then never concatenated at full resolution.
         """
@@ -203,6 +223,9 @@ class Refiner(nn.Module):
         fixed = F.conv2d(cond, self.context.weight + wg, self.context.bias + bg, padding=1)
         mono_chunks = list(mono_feat) if isinstance(mono_feat, (list, tuple)) else [mono_feat]
         hidden = torch.tanh(_cat([F.avg_pool2d(c.to(dt), s) for c in mono_chunks]))
+        # An identity refiner leaves P^0 as it is: no fit (it would only add rounding).
+        anchored = self.cfg.anchor == "sim3" and not self.is_identity()
+        anchor_w = (conf if anchor_weight is None else anchor_weight).detach().reshape(b, -1)
         out = []
         for _ in range(self.cfg.iters if iters is None else iters):
             p = cur / k
@@ -211,6 +234,8 @@ class Refiner(nn.Module):
             delta = F.pixel_shuffle(self.delta_head(hidden), s).permute(0, 2, 3, 1).to(cur.dtype)
             # Update in the caller's units, so a zero residual leaves P^j bit-for-bit unchanged.
             cur = cur + delta * k
+            if anchored:
+                cur = anchor_to(cur, pts, anchor_w)
             out.append(cur)
         return out
 
@@ -231,6 +256,16 @@ class Refiner(nn.Module):
         once = cost(*convs(self.cond_encoder), self.context)
         each = cost(*convs(self.point_encoder), *convs(self.delta_head)) + 3 * gate * (cfg.mono_dim + cfg.point_dim)
         return once + cfg.iters * each
+
+
+def anchor_to(x: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``x (B, H, W, 3)`` mapped by the similarity ``s R x + t`` that best fits it to ``target``
+    (same shape) under ``weight (B, H*W)``: what is left of ``x - target`` is a change of
+    shape, not of pose or scale. Solved in float32 at least, outside autocast; differentiable."""
+    b, dt = x.shape[0], torch.promote_types(x.dtype, torch.float32)
+    with torch.autocast(x.device.type, enabled=False):
+        sim = umeyama(x.to(dt).reshape(b, -1, 3), target.to(dt).reshape(b, -1, 3), weight.to(dt))
+        return sim.apply(x.to(dt)).to(x.dtype)
 
 
 def _patchify_conv(x: torch.Tensor, w: torch.Tensor, s: int) -> torch.Tensor:

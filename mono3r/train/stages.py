@@ -143,6 +143,7 @@ class StageSpec:
     fusion: str = "refine"  # mono3r stage: the paper's refinement, or one of models.fusion.FUSIONS
     refiner_width: float = 1.0  # mono3r stage: a new refiner's condition / point / head widths x this
     match_weight: float = 0.0  # pairwise stage: weight of the cross-attention correspondence loss
+    refiner_anchor: str = "none"  # mono3r stage: RefinerConfig.anchor ("sim3": updates keep pose and scale)
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -153,6 +154,8 @@ class StageSpec:
             del d["refiner_width"]
         if d["match_weight"] == 0.0:
             del d["match_weight"]
+        if d["refiner_anchor"] == "none":
+            del d["refiner_anchor"]
         return d
 
 
@@ -263,6 +266,8 @@ class Mono3RTask(Task):
                 )
             )
         refiner.cfg.iters = spec.refine_iters
+        refiner.cfg.anchor = spec.refiner_anchor
+        refiner.cfg.__post_init__()  # the anchor's name is checked
         self.model = Mono3R(pairwise, monocular, refiner)
         if spec.trainable not in TRAINABLE:
             raise ValueError(f"trainable={spec.trainable!r}: expected one of {TRAINABLE}")
