@@ -255,3 +255,26 @@ def test_the_shipped_files_load_and_fit_the_budget():
     differs = [k for k, v in baseline.state_dict().items() if not torch.equal(v, model.pairwise.state_dict()[k])]
     frozen = ("enc_", "patch_embed", "decoder_embed", *(f"dec_blocks{v}.{k}." for v in ("", "2") for k in (0, 1)))
     assert differs and not [k for k in differs if k.startswith(frozen)]  # both fine-tuned from one pretraining
+
+
+def test_the_shipped_refiner_reshapes_views_without_moving_them():
+    """mono3r-mini's refiner is Sim(3)-anchored (model card): on a held-out outdoor pair each
+    refined view differs from P^0, yet its weighted similarity fit to P^0 is the identity."""
+    from mono3r.eval.heldout import network_images
+    from mono3r.geometry import umeyama
+
+    model = Mono3R.pretrained()
+    assert model.refiner.cfg.anchor == "sim3"
+    views = render_scene("outdoor", n_views=2, size=(224, 224), seed=EVAL.start + 3)
+    img = network_images(views)
+    with torch.no_grad():
+        out = model(img[:1], img[1:])
+    for k, (conf, mask) in enumerate(((out.conf1, out.mask1), (out.conf2, out.mask2))):
+        p0, pn = out.iterates[0][k], out.iterates[-1][k]
+        w = (conf * mask).reshape(1, -1)
+        fit = umeyama(pn.reshape(1, -1, 3).double(), p0.reshape(1, -1, 3).double(), w.double())
+        depth = p0[..., 2].median().item()
+        assert abs(fit.s.item() - 1) < 1e-4 and (fit.R[0] - torch.eye(3, dtype=fit.R.dtype)).abs().max() < 1e-4
+        assert fit.t.abs().max().item() < 1e-4 * depth
+        moved = ((pn - p0).norm(dim=-1) / p0.norm(dim=-1))[mask].median().item()
+        assert moved > 1e-3, f"view {k + 1}: the refinement changed nothing ({moved:.2e})"
