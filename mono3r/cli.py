@@ -630,9 +630,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--refiner-anchor",
         choices=("none", "sim3"),  # models.refine.ANCHORS (not imported here: it pulls in torch)
-        default="none",
         help="mono3r: 'sim3' maps every refined iterate back onto P^0 by its best similarity, so refinement "
-        "reshapes a view without moving, turning or rescaling it within the pair (ours; 'none': the paper)",
+        "reshapes a view without moving, turning or rescaling it within the pair (ours; 'none': the paper). "
+        "Default: the --init model's choice, 'none' for a new refiner",
     )
     tr.add_argument(
         "--match-weight",

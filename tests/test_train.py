@@ -464,7 +464,15 @@ def test_refiner_anchor_is_set_by_the_stage_and_stored(data, tmp_path):
     got = Mono3R.load(out / "model.safetensors")
     assert got.refiner.cfg.anchor == "sim3" and not got.refiner.is_identity()
     assert json.loads((out / "run.json").read_text())["stage"]["refiner_anchor"] == "sim3"
-    assert StageSpec("mono3r").to_dict() == StageSpec("mono3r", refiner_anchor="none").to_dict()  # old states resume
+    # Without the flag a run from an anchored model keeps its anchor (training it on must not
+    # silently turn it into the paper's refinement); the flag can still turn it off.
+    args[args.index(str(tmp_path / "m.safetensors"))] = str(out / "model.safetensors")
+    for flag, want in (([], "sim3"), (["--refiner-anchor", "none"], "none")):
+        again = tmp_path / f"again_{want}"
+        args[args.index("--out") + 1] = str(again)
+        assert main(args + flag) == 0
+        assert Mono3R.load(again / "model.safetensors").refiner.cfg.anchor == want
+    assert "refiner_anchor" not in StageSpec("mono3r").to_dict()  # old states resume
     with pytest.raises(ValueError, match="anchor='rigid'"):
         _mono3r_task(refiner_anchor="rigid")
     with pytest.raises(SystemExit):

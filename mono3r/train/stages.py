@@ -143,7 +143,9 @@ class StageSpec:
     fusion: str = "refine"  # mono3r stage: the paper's refinement, or one of models.fusion.FUSIONS
     refiner_width: float = 1.0  # mono3r stage: a new refiner's condition / point / head widths x this
     match_weight: float = 0.0  # pairwise stage: weight of the cross-attention correspondence loss
-    refiner_anchor: str = "none"  # mono3r stage: RefinerConfig.anchor ("sim3": updates keep pose and scale)
+    # mono3r stage: RefinerConfig.anchor ("sim3": updates keep pose and scale); None: the given
+    # refiner's own (a new refiner: "none", the paper's)
+    refiner_anchor: str | None = None
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -154,7 +156,7 @@ class StageSpec:
             del d["refiner_width"]
         if d["match_weight"] == 0.0:
             del d["match_weight"]
-        if d["refiner_anchor"] == "none":
+        if d["refiner_anchor"] is None:
             del d["refiner_anchor"]
         return d
 
@@ -266,8 +268,9 @@ class Mono3RTask(Task):
                 )
             )
         refiner.cfg.iters = spec.refine_iters
-        refiner.cfg.anchor = spec.refiner_anchor
-        refiner.cfg.__post_init__()  # the anchor's name is checked
+        if spec.refiner_anchor is not None:
+            refiner.cfg.anchor = spec.refiner_anchor
+            refiner.cfg.__post_init__()  # the anchor's name is checked
         self.model = Mono3R(pairwise, monocular, refiner)
         if spec.trainable not in TRAINABLE:
             raise ValueError(f"trainable={spec.trainable!r}: expected one of {TRAINABLE}")
