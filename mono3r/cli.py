@@ -743,6 +743,16 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
+    finally:
+        _close_process_group()
+
+
+def _close_process_group() -> None:
+    """Destroy a torchrun launch's process group if this process still holds one, so that it
+    does not exit with open connections (gloo may abort at shutdown then)."""
+    dist = sys.modules.get("torch.distributed")  # never imported here just to check
+    if dist is not None and dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
 
 
 if __name__ == "__main__":

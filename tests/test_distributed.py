@@ -35,7 +35,7 @@ def test_two_processes_reconstruct_like_one(tmp_path):
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
     cmd += ["-m", "mono3r.cli", *args, "--out", str(tmp_path / "two"), "--min-conf", "1"]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.returncode == 0, proc.stderr[-8000:]
     one, two = Scene.load(tmp_path / "one" / "scene.npz"), Scene.load(tmp_path / "two" / "scene.npz")
     assert two.info["pairs"] == one.info["pairs"] == 12
     np.testing.assert_allclose(two.cam2world, one.cam2world, atol=1e-5)
