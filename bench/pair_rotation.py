@@ -23,17 +23,22 @@ import json
 import numpy as np
 import torch
 
-from mono3r.eval.heldout import heldout_scenes, network_images, relative_rotations, training_scenes
+from mono3r.eval.heldout import (
+    ANGLE_BINS,
+    heldout_scenes,
+    network_images,
+    rotations_by_angle,
+    scene_rotations,
+    training_scenes,
+)
 from mono3r.eval.metrics import rotation_angle_deg
 from mono3r.geometry.pointmaps import depth_to_world
 from mono3r.models import PairwiseNet
 from mono3r.models.pairwise import cross_attention_scores
-from mono3r.multiview import make_pairs, run_pairs
+from mono3r.multiview import make_pairs
 from mono3r.multiview.reconstruct import load_model
 from mono3r.train.losses import attention_match_loss
 from mono3r.train.stages import view_correspondences
-
-BINS = [(0, 10), (10, 30), (30, 60), (60, 180)]
 
 
 @torch.no_grad()
@@ -78,33 +83,22 @@ def main(argv=None) -> int:
     scenes = (training_scenes if a.seen else heldout_scenes)(a.scenes, 4)
     for ck in a.checkpoints:
         model = load_model(ck)
-        rot, peaks = [], []
-        for views in scenes:
-            pred = run_pairs(model, network_images(views), make_pairs(len(views), "complete"), progress=False)
-            rot.append(relative_rotations(pred, np.stack([v.cam2world for v in views])))
-            if a.attention:
-                peaks += attention_peaks(getattr(model, "pairwise", model), views)
-        rot = np.concatenate(rot)
+        rot = scene_rotations(model, scenes)
+        net = getattr(model, "pairwise", model)
+        peaks = [p for views in scenes for p in attention_peaks(net, views)] if a.attention else []
         out = {
             "checkpoint": ck,
             "pairs": len(rot),
             "err_median_deg": round(float(np.median(rot[:, 2])), 2),
             "within_15deg": round(float(np.mean(rot[:, 2] < 15)), 3),
         }
-        for lo, hi in BINS:
-            sel = (rot[:, 0] >= lo) & (rot[:, 0] < hi)
-            if sel.any():
-                ratio = float(np.median(rot[sel, 1] / np.maximum(rot[sel, 0], 1e-9)))
-                out[f"true {lo}-{hi} deg"] = {
-                    "pairs": int(sel.sum()),
-                    "pred/true": round(ratio, 2),
-                    "err_median_deg": round(float(np.median(rot[sel, 2])), 1),
-                }
+        for (lo, hi), (pairs, ratio, err) in rotations_by_angle(rot).items():
+            out[f"true {lo}-{hi} deg"] = {"pairs": pairs, "pred/true": round(ratio, 2), "err_median_deg": round(err, 1)}
         if peaks:
             angle = np.array([x[0] for x in peaks])
             acc = np.array([x[1] for x in peaks])  # (pairs, blocks)
             out["attention peak on partner, per block"] = [round(float(x), 3) for x in acc.mean(0)]
-            for lo, hi in BINS:
+            for lo, hi in ANGLE_BINS:
                 sel = (angle >= lo) & (angle < hi)
                 if sel.any():
                     out[f"true {lo}-{hi} deg"]["attention per block"] = [round(float(x), 3) for x in acc[sel].mean(0)]

@@ -26,15 +26,13 @@ import time
 import numpy as np
 import torch
 
-from mono3r.eval.heldout import heldout_scenes, network_images, relative_rotations, training_scenes
+from mono3r.eval.heldout import heldout_scenes, network_images, rotations_by_angle, scene_rotations, training_scenes
 from mono3r.geometry.pointmaps import depth_to_world
-from mono3r.multiview import make_pairs, run_pairs
+from mono3r.multiview import make_pairs
 from mono3r.multiview.reconstruct import load_model
 from mono3r.train.loop import autocast_dtype
 from mono3r.train.losses import pair_loss
 from mono3r.train.stages import gt_in_view1_frame
-
-BINS = [(0, 10), (10, 30), (30, 60), (60, 180)]
 
 
 def pair_tensors(scenes) -> dict[str, torch.Tensor]:
@@ -57,18 +55,11 @@ def pair_tensors(scenes) -> dict[str, torch.Tensor]:
 def rotation_summary(net, scenes) -> dict:
     """Per true-angle bin: pairs, median predicted / true angle, median error (degrees)."""
     net.eval()
-    rot = []
-    for views in scenes:
-        pred = run_pairs(net, network_images(views), make_pairs(len(views), "complete"), progress=False)
-        rot.append(relative_rotations(pred, np.stack([v.cam2world for v in views])))
+    rot = scene_rotations(net, scenes)
     net.train()
-    rot = np.concatenate(rot)
     out = {"err_median_deg": round(float(np.median(rot[:, 2])), 2)}
-    for lo, hi in BINS:
-        sel = (rot[:, 0] >= lo) & (rot[:, 0] < hi)
-        if sel.any():
-            ratio = float(np.median(rot[sel, 1] / np.maximum(rot[sel, 0], 1e-9)))
-            out[f"{lo}-{hi}"] = [int(sel.sum()), round(ratio, 2), round(float(np.median(rot[sel, 2])), 1)]
+    for (lo, hi), (pairs, ratio, err) in rotations_by_angle(rot).items():
+        out[f"{lo}-{hi}"] = [pairs, round(ratio, 2), round(err, 1)]
     return out
 
 

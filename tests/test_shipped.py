@@ -278,3 +278,14 @@ def test_the_shipped_refiner_reshapes_views_without_moving_them():
         assert fit.t.abs().max().item() < 1e-4 * depth
         moved = ((pn - p0).norm(dim=-1) / p0.norm(dim=-1))[mask].median().item()
         assert moved > 1e-3, f"view {k + 1}: the refinement changed nothing ({moved:.2e})"
+
+
+def test_rotations_by_angle_bins_pairs_by_true_angle():
+    from mono3r.eval.heldout import rotations_by_angle
+
+    rot = np.array([[5.0, 5.0, 1.0], [8.0, 4.0, 3.0], [40.0, 4.0, 36.0], [90.0, 45.0, 50.0], [10.0, 10.0, 0.5]])
+    bins = rotations_by_angle(rot)
+    assert list(bins) == [(0, 10), (10, 30), (30, 60), (60, 180)]  # 10 deg falls in [10, 30)
+    assert bins[(0, 10)] == (2, 0.75, 2.0)  # median of 1.0 and 0.5; of 1 and 3 deg
+    assert bins[(10, 30)] == (1, 1.0, 0.5) and bins[(30, 60)] == (1, 0.1, 36.0) and bins[(60, 180)] == (1, 0.5, 50.0)
+    assert list(rotations_by_angle(rot[:2])) == [(0, 10)]  # empty bins are left out

@@ -27,6 +27,7 @@ from ..multiview.align import PairPredictions
 from .metrics import median_scale, pose_metrics, rotation_angle_deg
 
 KINDS = ("indoor", "object", "outdoor")
+ANGLE_BINS = ((0, 10), (10, 30), (30, 60), (60, 180))  # degrees of true relative rotation, [lo, hi)
 
 
 def heldout_scenes(n: int, n_views: int, first_seed: int = EVAL.start, kinds=KINDS, size=(224, 224)):
@@ -141,6 +142,30 @@ def relative_rotations(pred: PairPredictions, cam2world: np.ndarray) -> np.ndarr
         true, est = cam2world[i][:3, :3].T @ cam2world[j][:3, :3], fit.R.numpy()
         out.append((rotation_angle_deg(true), rotation_angle_deg(est), rotation_angle_deg(est.T @ true)))
     return np.asarray(out, dtype=np.float64).reshape(-1, 3)
+
+
+@torch.no_grad()
+def scene_rotations(model, scenes: list[list[SyntheticView]]) -> np.ndarray:
+    """:func:`relative_rotations` of every ordered pair of every scene, stacked: ``(P, 3)``
+    degrees (true angle, predicted angle, error)."""
+    rot = []
+    for views in scenes:
+        pred = run_pairs(model, network_images(views), make_pairs(len(views), "complete"), progress=False)
+        rot.append(relative_rotations(pred, np.stack([v.cam2world for v in views])))
+    return np.concatenate(rot)
+
+
+def rotations_by_angle(rot: np.ndarray, bins=ANGLE_BINS) -> dict[tuple[int, int], tuple[int, float, float]]:
+    """Per bin ``[lo, hi)`` of the true angle that holds pairs of ``rot (P, 3)``
+    (:func:`relative_rotations`): ``(pairs, median predicted / true angle, median error deg)``.
+    A ratio of 1 means the network turns view 2 by the whole rotation, 0 by none of it."""
+    out = {}
+    for lo, hi in bins:
+        sel = (rot[:, 0] >= lo) & (rot[:, 0] < hi)
+        if sel.any():
+            ratio = float(np.median(rot[sel, 1] / np.maximum(rot[sel, 0], 1e-9)))
+            out[(lo, hi)] = (int(sel.sum()), ratio, float(np.median(rot[sel, 2])))
+    return out
 
 
 @torch.no_grad()
