@@ -249,9 +249,9 @@ def run_pairs_distributed(model, images: torch.Tensor, pairs, **kwargs) -> PairP
         if rank == 0:
             gathered[name] = torch.cat([p[: b - a].cpu() for p, a, b in zip(parts, bounds[:-1], bounds[1:])])
     # No rank leaves while another may still be talking to it; a rank that exits with its gloo
-    # connections open can abort at interpreter shutdown (seen once: SIGABRT of rank 1).
+    # connections open can abort at interpreter shutdown (seen once: SIGABRT of rank 1). The
+    # group stays up for further calls; every rank closes it when its command ends (cli.main).
     dist.barrier()
     if rank != 0:
-        dist.destroy_process_group()  # its part is done; rank 0 closes its own at exit (cli.main)
         return None
     return PairPredictions(edges=gathered["edges"], **{k: gathered[k] for k in fields})
