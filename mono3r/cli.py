@@ -224,12 +224,10 @@ def _parse_data(specs: list[str]) -> list[tuple[str, float]]:
 
 def _cmd_train(args) -> int:
 
-    from .checkpoints import load_monocular, load_pairwise
     from .data import DatasetMix, PairDataset, dust3r_dataset
-    from .models import MoGeV1, Mono3R, PairwiseNet
+    from .models import Mono3R
     from .train import FusionTask, Mono3RTask, MonocularTask, PairwiseTask, StageSpec, TrainConfig, train
-    from .train.stages import MINI_MONOCULAR, MINI_PAIRWISE
-    from .train.state import is_train_state, load_state_weights
+    from .train.stages import stage_weights
 
     if args.fusion != "refine" and args.stage != "mono3r":
         raise ValueError("--fusion applies to --stage mono3r only (the paper's Variant 1 / 2 of that stage)")
@@ -245,14 +243,6 @@ def _cmd_train(args) -> int:
     )
     if args.match_weight and args.stage != "pairwise":
         raise ValueError("--match-weight applies to --stage pairwise only (it supervises its cross-attention)")
-
-    def stage_weights(path, kind):
-        """A checkpoint, or a training state's weights (``OUT/state.safetensors`` of a run of
-        that stage: its mini architecture, without the optimizer and position)."""
-        if not is_train_state(path):
-            return load_pairwise(path) if kind == "pairwise" else load_monocular(path)
-        model = PairwiseNet(MINI_PAIRWISE) if kind == "pairwise" else MoGeV1(**MINI_MONOCULAR)
-        return load_state_weights(path, model)
 
     if args.stage == "pairwise":
         task = PairwiseTask(spec, stage_weights(args.init, "pairwise") if args.init else None)

@@ -413,6 +413,14 @@ def test_a_training_state_starts_a_new_run_from_its_weights(data, tmp_path):
     trained = load_state_weights(state, MoGeV1(**MINI_MONOCULAR)).state_dict()
     exported = load_monocular(first / "model.safetensors").state_dict()
     assert all(torch.equal(trained[k], v) for k, v in exported.items())
+    # stage_weights reads either file the same way (what --init / --monocular and the bench take)
+    from mono3r.train.stages import stage_weights
+
+    for source in (state, first / "model.safetensors"):
+        got = stage_weights(source, "monocular").state_dict()
+        assert all(torch.equal(got[k], v) for k, v in exported.items())
+    with pytest.raises(ValueError, match="expected 'pairwise' or 'monocular'"):
+        stage_weights(state, "mono3r")
     # --init STATE: the new run starts from those weights (a tiny step keeps it near them),
     # with its own optimizer, position and log
     assert main(args + ["--out", str(second), "--steps", "1", "--init", str(state), "--lr", "1e-7"]) == 0

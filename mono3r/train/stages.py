@@ -67,6 +67,21 @@ TRAINABLE = ("paper", "heads-refiner", "refiner")
 STAGES = ("pairwise", "monocular", "mono3r")
 
 
+def stage_weights(path, kind: str) -> nn.Module:
+    """A trained ``kind`` (``"pairwise"`` or ``"monocular"``) network from ``path``: a checkpoint
+    in any format its reader takes, or the weights of a training state (``OUT/state.safetensors``
+    of a run of that stage, the mini architecture; its optimizer and position are ignored)."""
+    from ..checkpoints import load_monocular, load_pairwise
+    from .state import is_train_state, load_state_weights
+
+    if kind not in ("pairwise", "monocular"):
+        raise ValueError(f"kind {kind!r}: expected 'pairwise' or 'monocular'")
+    if not is_train_state(path):
+        return load_pairwise(path) if kind == "pairwise" else load_monocular(path)
+    model = PairwiseNet(MINI_PAIRWISE) if kind == "pairwise" else MoGeV1(**MINI_MONOCULAR)
+    return load_state_weights(path, model)
+
+
 def gt_in_view1_frame(view1: dict, view2: dict) -> tuple[torch.Tensor, torch.Tensor]:
     """Both views' world points ``(B, H, W, 3)`` expressed in view 1's camera frame."""
     w2c = torch.linalg.inv(view1["camera_pose"].double())

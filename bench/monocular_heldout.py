@@ -1,0 +1,68 @@
+"""A monocular branch alone on held-out synthetic scenes: depth AbsRel after per-image scale and
+shift, and sky IoU (Mono3R-mini's monocular targets: <= 0.12, >= 0.95).
+
+    python bench/monocular_heldout.py MODEL [MODEL ...] [--scenes 48] [--seen 6] [--threads 2] \
+        [--json out.jsonl]
+
+``MODEL``: a monocular run's ``state.safetensors`` (the mini architecture), a MoGe checkpoint,
+or ``mono3r-mini`` (the shipped model's monocular branch). Held-out scenes are the first
+``--scenes`` 4-view scenes of the eval split (:func:`mono3r.eval.heldout.heldout_scenes`);
+the figures on their first 6 and 12 are printed too, since the first 6 hold the hardest scenes
+and earlier runs were compared on them. ``--seen K`` also scores the first K training scenes
+from new viewpoints: the gap is what was learnt only for the scenes seen.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import torch
+
+from mono3r.eval.heldout import evaluate_monocular, heldout_scenes, training_scenes
+from mono3r.models import Mono3R
+from mono3r.train.stages import stage_weights
+
+
+def _r(x: float):
+    return None if math.isnan(x) else round(x, 4)  # no sky in any view: no IoU (JSON has no NaN)
+
+
+def load(name: str):
+    if name == "mono3r-mini":
+        return Mono3R.pretrained().monocular
+    return stage_weights(name, "monocular")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("models", nargs="+")
+    p.add_argument("--scenes", type=int, default=48, help="held-out scenes of 4 views")
+    p.add_argument("--seen", type=int, default=6, help="training scenes of 4 views from new viewpoints")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", help="append one record per model (JSON lines)")
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    t0 = time.perf_counter()
+    held = heldout_scenes(a.scenes, 4)
+    seen = training_scenes(a.seen, 4) if a.seen else []
+    print(f"rendered {a.scenes} held-out + {a.seen} seen scenes x 4 views in {time.perf_counter() - t0:.1f} s")
+    for name in a.models:
+        model = load(name).eval()
+        rec = {"model": name}
+        for n in sorted({min(6, a.scenes), min(12, a.scenes), a.scenes}):
+            r = evaluate_monocular(model, held[:n])
+            rec[f"heldout{n}"], rec[f"heldout{n}_sky_iou"] = _r(r["absrel"]), _r(r["sky_iou"])
+        if seen:
+            r = evaluate_monocular(model, seen)
+            rec[f"seen{a.seen}"], rec[f"seen{a.seen}_sky_iou"] = _r(r["absrel"]), _r(r["sky_iou"])
+        print(json.dumps(rec))
+        if a.json:
+            with open(a.json, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+
+
+if __name__ == "__main__":
+    main()
