@@ -55,6 +55,7 @@ def main() -> None:
         for n in sorted({min(6, a.scenes), min(12, a.scenes), a.scenes}):
             r = evaluate_monocular(model, held[:n])
             rec[f"heldout{n}"], rec[f"heldout{n}_sky_iou"] = _r(r["absrel"]), _r(r["sky_iou"])
+        rec[f"heldout{a.scenes}_views_with_sky"] = r["views_with_sky"]  # of 4 per scene: what the IoU averages
         if seen:
             r = evaluate_monocular(model, seen)
             rec[f"seen{a.seen}"], rec[f"seen{a.seen}_sky_iou"] = _r(r["absrel"]), _r(r["sky_iou"])
