@@ -202,6 +202,50 @@ def test_pose_graph_step_straightens_a_long_ring_of_views():
     assert with_step.history[-1]["loss"] <= without.history[-1]["loss"]
 
 
+def test_pose_graph_steps_are_shortened_to_the_trust_limits():
+    from mono3r.multiview.align import POSE_STEP_MAX_LOG_SCALE, POSE_STEP_MAX_ROTATION, _trusted_step_factor
+
+    radius = torch.tensor(2.0)
+    xi = torch.zeros(4, 7)
+    xi[0, 0] = 0.5 * POSE_STEP_MAX_ROTATION  # within every limit: kept whole
+    xi[1, 1] = 3 * POSE_STEP_MAX_ROTATION  # 3x the rotation limit
+    xi[2, 3:6] = torch.tensor([3.0, 4.0, 0.0])  # a shift of 5 = 2.5 radii (limit 1 radius)
+    xi[3, 6] = -4 * POSE_STEP_MAX_LOG_SCALE
+    f = _trusted_step_factor(xi, radius)
+    torch.testing.assert_close(f, torch.tensor([1.0, 1 / 3, 1 / 2.5, 1 / 4]))
+
+
+def _slot_moments(p: torch.Tensor, y: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """One slot's ``(4, 5)`` moments and ``(3, 3)`` ``sum w y y^T`` (the layout of _pose_graph_step)."""
+    m = torch.zeros(4, 5, dtype=torch.float64)
+    yy2 = y.square().sum(1)
+    m[:3, :3] = (w[:, None] * p).T @ y
+    m[:3, 3], m[:3, 4] = (w[:, None] * p).sum(0), (w[:, None] * p * yy2[:, None]).sum(0)
+    m[3, :3], m[3, 3], m[3, 4] = (w[:, None] * y).sum(0), w.sum(), (w * yy2).sum()
+    return m, (w[:, None] * y).T @ y
+
+
+def test_pose_graph_step_survives_a_pair_without_weight():
+    # Three views in a triangle; pair 2's points all lost their weight (as a diverging
+    # alignment's IRLS weights can): its block is zero, and the step stays finite and leaves it.
+    from mono3r.multiview.align import _edge_sims, _pose_graph_step
+
+    g = torch.Generator().manual_seed(0)
+    edges = torch.tensor([[0, 1], [1, 2], [2, 0]])
+    moments, yy = torch.zeros(3, 2, 4, 5, dtype=torch.float64), torch.zeros(3, 2, 3, 3, dtype=torch.float64)
+    for e in range(3):
+        for half in range(2):
+            y = torch.randn(50, 3, generator=g, dtype=torch.float64)
+            p = 1.1 * y + 0.01 * torch.randn(50, 3, generator=g, dtype=torch.float64)
+            w = torch.full((50,), 0.0 if e == 2 else 1.0, dtype=torch.float64)
+            moments[e, half], yy[e, half] = _slot_moments(p, y, w)
+    sims = _edge_sims(moments.sum(1))
+    xi_v, xi_e = _pose_graph_step(moments, yy, edges, sims, n_views=3, fixed=0)
+    assert torch.isfinite(xi_v).all() and torch.isfinite(xi_e).all()
+    assert xi_v[0].abs().max() == 0  # the gauge view is held
+    assert xi_e[2].abs().max() < 1e-6  # nothing pulls the weightless pair anywhere
+
+
 def test_iterations_stop_when_the_loss_stops_changing():
     depth, K, c2w = _scene(n=6, seed=3)
     pairs = _pairs(depth, K, c2w, noise=0.01, seed=3)

@@ -211,6 +211,27 @@ def _edge_sims(moments: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch
     return sim.s.float(), sim.R.float(), sim.t.float()
 
 
+# The pose-graph step linearises every motion about the current cameras, so it is trusted only
+# near them: the views' joint step is shortened to at most this rotation (rad), log-scale and
+# shift (in RMS radii of the world points), each pair's step likewise. Poor pairs can make the
+# plain Gauss-Newton step enormous (measured on a held-out sequence: rotation 11.0 rad,
+# log-scale 24.7, after which the alignment diverged and a pair lost all its weight); the
+# largest first steps of four ordinary sequences were 0.11, 0.44 and 0.55, so these limits
+# leave such sequences exactly as they were.
+POSE_STEP_MAX_ROTATION = 1.0
+POSE_STEP_MAX_LOG_SCALE = 1.0
+POSE_STEP_MAX_SHIFT = 1.0
+
+
+def _trusted_step_factor(xi: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
+    """``(...)`` factor in (0, 1] that shortens steps ``xi (..., 7)`` (``omega, tau, sigma``) to
+    the trust limits above; ``radius`` the world's RMS radius (the unit of the shift)."""
+    rot = xi[..., :3].norm(dim=-1) / POSE_STEP_MAX_ROTATION
+    shift = xi[..., 3:6].norm(dim=-1) / (POSE_STEP_MAX_SHIFT * radius)
+    scale = xi[..., 6].abs() / POSE_STEP_MAX_LOG_SCALE
+    return 1 / torch.stack([rot, shift, scale], -1).amax(-1).clamp_min(1)
+
+
 def _pose_graph_step(
     slot_moments: torch.Tensor, slot_yy: torch.Tensor, edges: torch.Tensor, sims, n_views: int, fixed: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -255,7 +276,9 @@ def _pose_graph_step(
     g = torch.cat([-cross, my - q_sum, (ss - N.diagonal(dim1=-2, dim2=-1).sum(-1))[..., None]], -1)
     # Eliminate each pair's xi_e: He xi_e = H1 xi_i + H2 xi_j + g1 + g2.
     He = H.sum(1)
-    He = He + 1e-9 * He.diagonal(dim1=-2, dim2=-1).mean(-1)[:, None, None] * torch.eye(7, dtype=m.dtype)
+    # relative damping, plus an absolute floor for a pair whose points all lost their weight
+    damp = 1e-9 * He.diagonal(dim1=-2, dim2=-1).mean(-1) + 1e-30
+    He = He + damp[:, None, None] * torch.eye(7, dtype=m.dtype)
     He_inv = torch.linalg.inv(He)
     gsum = g.sum(1)
     Hg = torch.zeros(7 * n_views, 7 * n_views, dtype=m.dtype)
@@ -277,13 +300,16 @@ def _pose_graph_step(
     keep = torch.ones(7 * n_views, dtype=torch.bool)
     keep[7 * fixed : 7 * fixed + 7] = False
     Hk = Hg[keep][:, keep]
-    Hk = Hk + 1e-9 * Hk.diagonal().mean() * torch.eye(len(Hk), dtype=m.dtype)
+    Hk = Hk + (1e-9 * Hk.diagonal().mean() + 1e-30) * torch.eye(len(Hk), dtype=m.dtype)
     xi = torch.zeros(7 * n_views, dtype=m.dtype)
     xi[keep] = torch.linalg.solve(Hk, -gg[keep])
-    xi_v = xi.view(n_views, 7)
+    radius = (ss.sum() / wsum.sum().clamp_min(1e-300)).sqrt().clamp_min(1e-300)
+    xi_v = xi.view(n_views, 7) * _trusted_step_factor(xi.view(n_views, 7), radius).min()
+    # each pair's best step given the (shortened) view steps, shortened in turn
     xi_e = (He_inv @ (H[:, 0] @ xi_v[idx[:, 0], :, None] + H[:, 1] @ xi_v[idx[:, 1], :, None] + gsum[..., None]))[
         ..., 0
     ]
+    xi_e = xi_e * _trusted_step_factor(xi_e, radius)[:, None]
     return xi_v.float(), xi_e.float()
 
 
