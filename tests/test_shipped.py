@@ -143,6 +143,24 @@ def test_ship_keeps_the_baseline_the_same_network_under_a_new_model(fake_weights
     assert (mono3r["steps"], mono3r["pairs_seen"], mono3r["wall_time_s"], len(mono3r["stretches"])) == (20, 40, 120, 2)
     shipped = Mono3R.pretrained()
     assert torch.equal(shipped.refiner.delta_head[-1].weight, model.refiner.delta_head[-1].weight.half().float())
+    assert "monocular_swapped_in" not in res["mono3r-mini"]
+    # --swap-monocular: the last monocular run's branch replaces the one the refiner trained with
+    from mono3r.checkpoints.moge import save_monocular
+
+    with pytest.raises(FileNotFoundError, match="no state.safetensors or model.safetensors"):
+        ship(runs["pairwise"], runs["monocular"], runs["mono3r_more"], out=folder, swap_monocular=True)
+    newer = load_monocular(tiny_checkpoints()["monocular"])
+    name = next(k for k, v in newer.state_dict().items() if v.ndim > 1 and v.is_floating_point())
+    with torch.no_grad():
+        newer.state_dict()[name].add_(0.125)
+    save_monocular(newer, runs["monocular"] / "model.safetensors")
+    res = ship(runs["pairwise"], runs["monocular"], runs["mono3r_more"], out=folder, swap_monocular=True)
+    assert "put in after the mono3r stage" in res["mono3r-mini"]["monocular_swapped_in"]
+    swapped = Mono3R.pretrained()
+    got = swapped.monocular.state_dict()
+    assert all(torch.equal(got[k], v.half().float()) for k, v in newer.state_dict().items())
+    assert not torch.equal(got[name], model.monocular.state_dict()[name].half().float())
+    assert torch.equal(swapped.refiner.delta_head[-1].weight, shipped.refiner.delta_head[-1].weight)
 
 
 def test_untrained_refiner_is_labelled_pairwise_only(scene_dir):

@@ -73,12 +73,23 @@ def _runs(arg) -> list:
 
 
 def ship(
-    pairwise_run, monocular_run, mono3r_run, dust3r_run=None, out=WEIGHTS_DIR, data: str = "", hardware: str = ""
+    pairwise_run,
+    monocular_run,
+    mono3r_run,
+    dust3r_run=None,
+    out=WEIGHTS_DIR,
+    data: str = "",
+    hardware: str = "",
+    swap_monocular: bool = False,
 ) -> dict:
     """Write ``mono3r-mini`` (from the last ``mono3r_run``) and, from ``dust3r_run``, ``dust3r-mini``.
     Each ``*_run`` is a run folder or a list of them (stretches, see :func:`stage_summary`).
     Without ``dust3r_run`` an existing ``dust3r-mini`` in ``out`` is kept: its weights are
-    re-stored against the new ``mono3r-mini`` so that it stays the same network."""
+    re-stored against the new ``mono3r-mini`` so that it stays the same network.
+
+    ``swap_monocular``: the monocular branch is the last ``monocular_run``'s (its
+    ``state.safetensors``, else ``model.safetensors``), not the one the ``mono3r`` stage trained
+    against; the refiner then runs on a cue it was not trained with, and the recipe says so."""
     from ..checkpoints.dust3r import load_pairwise
     from ..checkpoints.mono3r import save_mono3r
     from ..checkpoints.state_dict import ours_recipe
@@ -93,6 +104,18 @@ def ship(
         "stages": {k: stage_summary(v) for k, v in runs.items()},
     }
     model = Mono3R.load(Path(runs["mono3r"][-1]) / "model.safetensors")
+    if swap_monocular:
+        from .stages import stage_weights
+
+        last = Path(runs["monocular"][-1])
+        state = next((f for f in (last / "state.safetensors", last / "model.safetensors") if f.is_file()), None)
+        if state is None:
+            raise FileNotFoundError(f"{last}: no state.safetensors or model.safetensors to swap in")
+        model.monocular.load_state_dict(stage_weights(state, "monocular").state_dict())
+        recipe["monocular_swapped_in"] = (
+            f"the monocular branch is {state}'s, put in after the mono3r stage, whose refiner "
+            "trained against an earlier monocular branch"
+        )
     baseline = out / "dust3r-mini.safetensors"
     if dust3r_run is not None:
         net = load_pairwise(Path(dust3r_run) / "model.safetensors")
@@ -132,8 +155,13 @@ def main(argv=None) -> int:
     p.add_argument("--data", default="", help="one line describing the training data")
     p.add_argument("--hardware", default="", help="one line describing where and in what precision it trained")
     p.add_argument("--out", default=str(WEIGHTS_DIR))
+    p.add_argument(
+        "--swap-monocular",
+        action="store_true",
+        help="use the last --monocular-run's branch (state.safetensors) instead of the one the mono3r run trained with",
+    )
     a = p.parse_args(argv)
-    res = ship(a.pairwise_run, a.monocular_run, a.mono3r_run, a.dust3r_run, a.out, a.data, a.hardware)
+    res = ship(a.pairwise_run, a.monocular_run, a.mono3r_run, a.dust3r_run, a.out, a.data, a.hardware, a.swap_monocular)
     for name in res:
         f = Path(a.out) / f"{name}.safetensors"
         print(f"{f}: {f.stat().st_size / 1e6:.1f} MB")
