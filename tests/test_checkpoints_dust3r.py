@@ -186,6 +186,28 @@ def test_our_format_round_trip(tmp_path, model):
     assert not list(tmp_path.glob(".*tmp"))
 
 
+def test_safetensors_whose_header_length_starts_like_a_pickle_is_ours(tmp_path):
+    # The first byte of a safetensors file is its header length's low byte; 0x80 is also the
+    # pickle opcode that starts a bare .pth. A file with that length must still read as ours.
+    from mono3r.checkpoints.dust3r import detect_format
+    from mono3r.checkpoints.state_dict import save_ours
+
+    net = load_pairwise(parity_file("dust3r", "models", "tiny_linear.pth"))
+    path = tmp_path / "ours.safetensors"
+    for k in range(0, 256):
+        save_ours(path, net, "pairwise", net.cfg.to_dict(), recipe={"note": "x" * k})
+        if path.read_bytes()[:1] == b"\x80":
+            break
+    else:
+        pytest.fail("no header length ending in 0x80 among 256 recipe sizes")
+    assert detect_format(path) == "ours"
+    again = load_pairwise(path)
+    assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), again.state_dict().values()))
+    bare = tmp_path / "bare.pth"  # a bare pickle (protocol 2) still reads as a .pth
+    bare.write_bytes(pickle.dumps({"model": {}}, protocol=2))
+    assert detect_format(bare) == "pth"
+
+
 def test_hf_config_with_infinity_tokens_and_missing_croco_defaults():
     net = load_pairwise(parity_file("dust3r", "models", "tiny_dpt_hf"))
     assert net.cfg.depth_mode == ("exp", -math.inf, math.inf)

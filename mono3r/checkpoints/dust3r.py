@@ -124,11 +124,14 @@ def detect_format(path) -> str:
     if not path.exists():
         raise CheckpointError(path, "no such file or directory")
     with open(path, "rb") as f:
-        head = f.read(8)
-    if head[:2] == b"PK" or head[:1] == b"\x80":
-        return "pth"
-    if len(head) == 8:
+        head = f.read(9)
+    size = path.stat().st_size
+    # safetensors: an 8-byte little-endian header length, then the JSON header. Tested first: the
+    # length's low byte is 0x80 in one file of 256, which a bare pickle test takes for a .pth.
+    if len(head) == 9 and head[8:9] == b"{" and 0 < int.from_bytes(head[:8], "little") <= size - 8:
         return "ours"
+    if head[:2] == b"PK" or (head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05")):
+        return "pth"  # a zip (torch.save) or a bare pickle (protocol 2-5)
     raise CheckpointError(path, "unrecognised checkpoint format (expected .pth, a HF folder or .safetensors)")
 
 
