@@ -30,6 +30,20 @@ def _r(x: float):
     return None if math.isnan(x) else round(x, 4)  # no sky in any view: no IoU (JSON has no NaN)
 
 
+def _pooled(parts: list[dict]) -> dict:
+    """:func:`evaluate_monocular` of consecutive scene groups as one result over all their views
+    (each mean weighted by the views it averages), so no scene is scored twice."""
+    views = sum(p["views"] for p in parts)
+    sky = [p for p in parts if p["views_with_sky"]]
+    n_sky = sum(p["views_with_sky"] for p in sky)
+    return {
+        "absrel": sum(p["absrel"] * p["views"] for p in parts) / views,
+        "sky_iou": sum(p["sky_iou"] * p["views_with_sky"] for p in sky) / n_sky if n_sky else float("nan"),
+        "views": views,
+        "views_with_sky": n_sky,
+    }
+
+
 def load(name: str):
     if name == "mono3r-mini":
         return Mono3R.pretrained().monocular
@@ -52,8 +66,10 @@ def main() -> None:
     for name in a.models:
         model = load(name).eval()
         rec = {"model": name}
-        for n in sorted({min(6, a.scenes), min(12, a.scenes), a.scenes}):
-            r = evaluate_monocular(model, held[:n])
+        ends = sorted({min(6, a.scenes), min(12, a.scenes), a.scenes})
+        groups = [evaluate_monocular(model, held[lo:hi]) for lo, hi in zip([0, *ends], ends)]
+        for k, n in enumerate(ends):
+            r = _pooled(groups[: k + 1])
             rec[f"heldout{n}"], rec[f"heldout{n}_sky_iou"] = _r(r["absrel"]), _r(r["sky_iou"])
         rec[f"heldout{a.scenes}_views_with_sky"] = r["views_with_sky"]  # of 4 per scene: what the IoU averages
         if seen:
