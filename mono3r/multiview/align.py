@@ -249,7 +249,8 @@ def _pose_graph_step(
     ``slot_moments (E, 2, 4, 5)``: per pair and half, ``[sum w p y^T, sum w p, sum w p |y|^2]``
     over ``[sum w y^T, sum w, sum w |y|^2]`` (``p`` the pair's centred points, ``y`` the centred
     world points); ``slot_yy (E, 2, 3, 3)``: ``sum w y y^T``; ``sims``: the pairs' ``(s, R, t)``
-    with ``p ~ s R y + t``. Returns ``xi`` of the views ``(V, 7)`` and of the pairs ``(E, 7)``.
+    with ``p ~ s R y + t``. Returns ``xi`` of the views ``(V, 7)`` and of the pairs ``(E, 7)``,
+    shortened to the trust limits ``POSE_STEP_MAX_*``.
     """
     m = slot_moments.double()
     yy = slot_yy.double()
