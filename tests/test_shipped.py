@@ -221,6 +221,28 @@ def test_pair_relative_rotations_from_exact_and_rotated_pointmaps():
     assert np.abs(err[[0, 1, 3]]).max() < 1e-3 and err[2] == pytest.approx(20.0, abs=1e-3)
 
 
+def test_score_pairs_scores_every_ordered_pair_once_and_evaluate_pairs_sums_it_up():
+    from mono3r.eval.heldout import evaluate_pairs, heldout_scenes, score_pairs
+
+    net = load_pairwise("dust3r-mini").eval()
+    scenes = [views[:3] for views in heldout_scenes(2, 4)]
+    absrel, rot = score_pairs(net, scenes)
+    assert absrel.shape == (12,) and rot.shape == (12, 3)  # 3 views: 6 ordered pairs a scene
+    assert np.isfinite(absrel).all() and (absrel > 0).all()
+    c2w = [np.stack([v.cam2world for v in views]) for views in scenes]
+    true = [
+        np.degrees(Rotation.from_matrix(c[i][:3, :3].T @ c[j][:3, :3]).magnitude())
+        for c in c2w
+        for i in range(3)
+        for j in range(3)
+        if i != j
+    ]
+    assert np.allclose(np.sort(rot[:, 0]), np.sort(true), atol=1e-3)
+    summary = evaluate_pairs(net, scenes)
+    assert summary["pairs"] == 12 and summary["absrel"] == pytest.approx(absrel.mean())
+    assert summary["rel_rot_median_deg"] == pytest.approx(np.median(rot[:, 2]))
+
+
 def test_heldout_depth_metrics_by_hand():
     gt = np.full((4, 4), 2.0)
     gt[:2] = 4.0

@@ -103,21 +103,27 @@ def network_images(views: list[SyntheticView]) -> torch.Tensor:
 
 
 @torch.no_grad()
-def evaluate_pairs(model, scenes: list[list[SyntheticView]]) -> dict:
-    """Every ordered pair of each scene: AbsRel of view 1's depth (median scaling) and the error
-    of the pair's relative rotation (degrees: median, and the share within 15 degrees)."""
+def score_pairs(model, scenes: list[list[SyntheticView]]) -> tuple[np.ndarray, np.ndarray]:
+    """Every ordered pair of each scene (complete graph), stacked over the scenes: ``(P,)``
+    AbsRel of view 1's depth after median scaling, and ``(P', 3)`` :func:`relative_rotations`
+    (true angle, predicted angle, error; degrees)."""
     vals, rot = [], []
     for views in scenes:
-        pairs = make_pairs(len(views), "complete")
-        pred = run_pairs(model, network_images(views), pairs, progress=False)
+        pred = run_pairs(model, network_images(views), make_pairs(len(views), "complete"), progress=False)
         for e, (i, _) in enumerate(pred.edges.tolist()):
             vals.append(median_scaled_absrel(pred.pts1[e, ..., 2].numpy(), views[i].depth, views[i].valid))
         rot.append(relative_rotations(pred, np.stack([v.cam2world for v in views])))
-    rot = np.concatenate(rot)
+    return np.asarray(vals, dtype=np.float64), np.concatenate(rot)
+
+
+def evaluate_pairs(model, scenes: list[list[SyntheticView]]) -> dict:
+    """:func:`score_pairs` summed up: mean AbsRel, and the relative rotation's error (degrees:
+    median, and the share within 15 degrees)."""
+    absrel, rot = score_pairs(model, scenes)
     wide = rot[:, 0] > 10
     return {
-        "absrel": float(np.mean(vals)),
-        "pairs": len(vals),
+        "absrel": float(np.mean(absrel)),
+        "pairs": len(absrel),
         "rel_rot_median_deg": float(np.median(rot[:, 2])),
         "rel_rot_within_15deg": float(np.mean(rot[:, 2] < 15)),
         # how much of a wide pair's rotation the network predicts (1: all of it; 0: none)
@@ -144,15 +150,10 @@ def relative_rotations(pred: PairPredictions, cam2world: np.ndarray) -> np.ndarr
     return np.asarray(out, dtype=np.float64).reshape(-1, 3)
 
 
-@torch.no_grad()
 def scene_rotations(model, scenes: list[list[SyntheticView]]) -> np.ndarray:
     """:func:`relative_rotations` of every ordered pair of every scene, stacked: ``(P, 3)``
     degrees (true angle, predicted angle, error)."""
-    rot = []
-    for views in scenes:
-        pred = run_pairs(model, network_images(views), make_pairs(len(views), "complete"), progress=False)
-        rot.append(relative_rotations(pred, np.stack([v.cam2world for v in views])))
-    return np.concatenate(rot)
+    return score_pairs(model, scenes)[1]
 
 
 def rotations_by_angle(rot: np.ndarray, bins=ANGLE_BINS) -> dict[tuple[int, int], tuple[int, float, float]]:

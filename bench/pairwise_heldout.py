@@ -1,0 +1,81 @@
+"""A pairwise network alone on held-out synthetic scenes: per-pair depth AbsRel after per-view
+median scaling (Mono3R-mini's pairwise target: <= 0.10) and the pair's relative rotation.
+
+    python bench/pairwise_heldout.py MODEL [MODEL ...] [--scenes 24] [--seen 6] [--threads 2] \
+        [--json out.jsonl]
+
+``MODEL``: a pairwise run's ``state.safetensors`` (the mini architecture), a DUSt3R checkpoint,
+or a shipped name (``dust3r-mini``; ``mono3r-mini`` scores its pairwise branch, before
+refinement). Held-out scenes are the first ``--scenes`` 4-view scenes of the eval split
+(:func:`mono3r.eval.heldout.heldout_scenes`), every ordered pair (12 a scene); the first 6 are
+reported apart, as the other held-out scripts do. ``--seen K`` also scores the first K training
+scenes from new viewpoints: the gap is what was learnt only for the scenes seen. Per bin of the
+true rotation angle: pairs, median predicted / true angle (1: the network turns view 2 by the
+whole rotation, 0: by none of it), median error. One JSON line per model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+from mono3r.eval.heldout import heldout_scenes, rotations_by_angle, score_pairs, training_scenes
+from mono3r.models import Mono3R
+from mono3r.train.stages import stage_weights
+
+
+def load(name: str):
+    if name == "mono3r-mini":
+        return Mono3R.pretrained().pairwise
+    return stage_weights(name, "pairwise")
+
+
+def summary(absrel: np.ndarray, rot: np.ndarray) -> dict:
+    out = {
+        "absrel": round(float(absrel.mean()), 4),
+        "pairs": len(absrel),
+        "rot_err_median_deg": round(float(np.median(rot[:, 2])), 2),
+        "rot_within_15deg": round(float(np.mean(rot[:, 2] < 15)), 3),
+    }
+    for (lo, hi), (n, ratio, err) in rotations_by_angle(rot).items():
+        out[f"true {lo}-{hi} deg"] = {"pairs": n, "pred/true": round(ratio, 2), "err_median_deg": round(err, 1)}
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("models", nargs="+")
+    p.add_argument("--scenes", type=int, default=24, help="held-out scenes of 4 views")
+    p.add_argument("--seen", type=int, default=6, help="training scenes of 4 views from new viewpoints")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", help="append one record per model (JSON lines)")
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    t0 = time.perf_counter()
+    held = heldout_scenes(a.scenes, 4)
+    seen = training_scenes(a.seen, 4) if a.seen else []
+    print(f"rendered {a.scenes} held-out + {a.seen} seen scenes x 4 views in {time.perf_counter() - t0:.1f} s")
+    for name in a.models:
+        t0 = time.perf_counter()
+        model = load(name).eval()
+        first = min(6, a.scenes)
+        parts = [score_pairs(model, held[:first]), score_pairs(model, held[first:]) if a.scenes > first else None]
+        absrel = np.concatenate([x[0] for x in parts if x is not None])
+        rot = np.concatenate([x[1] for x in parts if x is not None])
+        rec = {"model": name, f"heldout{a.scenes}": summary(absrel, rot)}
+        rec[f"heldout{first}_absrel"] = round(float(parts[0][0].mean()), 4)
+        if seen:
+            rec[f"seen{a.seen}"] = summary(*score_pairs(model, seen))
+        rec["seconds"] = round(time.perf_counter() - t0, 1)
+        print(json.dumps(rec), flush=True)
+        if a.json:
+            with open(a.json, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+
+
+if __name__ == "__main__":
+    main()
