@@ -1,7 +1,7 @@
 """Package trained runs as the shipped models (``mono3r/weights/``), with their recipe.
 
-    python -m mono3r.train.ship --pairwise-run RUN --monocular-run RUN [--monocular-run RUN ...] \\
-        --mono3r-run RUN [--mono3r-run RUN ...] [--dust3r-run RUN] [--out mono3r/weights]
+    python -m mono3r.train.ship --pairwise-run RUN [--pairwise-run RUN ...] --monocular-run RUN \\
+        [--monocular-run RUN ...] --mono3r-run RUN [--mono3r-run RUN ...] [--dust3r-run RUN] [--out mono3r/weights]
 
 ``mono3r-mini.safetensors``: the ``mono3r`` stage's model (all parts) in float16, its header's
 ``recipe`` summarising every stage's run (steps, pairs seen, wall time, final losses, data).
@@ -146,10 +146,10 @@ def ship(
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--pairwise-run", required=True)
     p.add_argument(
-        "--monocular-run", required=True, action="append", help="repeat for stretches, each --init from the last"
+        "--pairwise-run", required=True, action="append", help="repeat for stretches, each --init from the last"
     )
+    p.add_argument("--monocular-run", required=True, action="append", help="repeat as --pairwise-run")
     p.add_argument("--mono3r-run", required=True, action="append", help="repeat as --monocular-run")
     p.add_argument("--dust3r-run")
     p.add_argument("--data", default="", help="one line describing the training data")
