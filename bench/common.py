@@ -219,3 +219,26 @@ def rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
 def rel_l2(a: torch.Tensor, b: torch.Tensor) -> float:
     """``||a - b|| / ||b||`` over all elements."""
     return ((a.float() - b.float()).norm() / b.float().norm()).item()
+
+
+def heldout_models_cli(doc: str, default_scenes: int):
+    """Arguments and scenes of the held-out scripts (``monocular_heldout``, ``pairwise_heldout``):
+    ``(args, held-out scenes, seen scenes)``, 4 views each, from the eval split and, for
+    ``--seen``, the first training scenes from new viewpoints."""
+    import argparse
+
+    from mono3r.eval.heldout import heldout_scenes, training_scenes
+
+    p = argparse.ArgumentParser(description=doc.split("\n")[0])
+    p.add_argument("models", nargs="+")
+    p.add_argument("--scenes", type=int, default=default_scenes, help="held-out scenes of 4 views")
+    p.add_argument("--seen", type=int, default=6, help="training scenes of 4 views from new viewpoints")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", help="append one record per model (JSON lines)")
+    a = p.parse_args()
+    torch.set_num_threads(a.threads)
+    t0 = time.perf_counter()
+    held = heldout_scenes(a.scenes, 4)
+    seen = training_scenes(a.seen, 4) if a.seen else []
+    print(f"rendered {a.scenes} held-out + {a.seen} seen scenes x 4 views in {time.perf_counter() - t0:.1f} s")
+    return a, held, seen

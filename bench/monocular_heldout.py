@@ -14,14 +14,12 @@ from new viewpoints: the gap is what was learnt only for the scenes seen.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
-import time
 
-import torch
+from common import heldout_models_cli
 
-from mono3r.eval.heldout import evaluate_monocular, heldout_scenes, training_scenes
+from mono3r.eval.heldout import evaluate_monocular
 from mono3r.models import Mono3R
 from mono3r.train.stages import stage_weights
 
@@ -51,18 +49,7 @@ def load(name: str):
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("models", nargs="+")
-    p.add_argument("--scenes", type=int, default=48, help="held-out scenes of 4 views")
-    p.add_argument("--seen", type=int, default=6, help="training scenes of 4 views from new viewpoints")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--json", help="append one record per model (JSON lines)")
-    a = p.parse_args()
-    torch.set_num_threads(a.threads)
-    t0 = time.perf_counter()
-    held = heldout_scenes(a.scenes, 4)
-    seen = training_scenes(a.seen, 4) if a.seen else []
-    print(f"rendered {a.scenes} held-out + {a.seen} seen scenes x 4 views in {time.perf_counter() - t0:.1f} s")
+    a, held, seen = heldout_models_cli(__doc__, default_scenes=48)
     for name in a.models:
         model = load(name).eval()
         rec = {"model": name}

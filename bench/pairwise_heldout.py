@@ -16,14 +16,13 @@ whole rotation, 0: by none of it), median error. One JSON line per model.
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 
 import numpy as np
-import torch
+from common import heldout_models_cli
 
-from mono3r.eval.heldout import heldout_scenes, rotations_by_angle, score_pairs, training_scenes
+from mono3r.eval.heldout import rotations_by_angle, score_pairs
 from mono3r.models import Mono3R
 from mono3r.train.stages import stage_weights
 
@@ -47,18 +46,7 @@ def summary(absrel: np.ndarray, rot: np.ndarray) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("models", nargs="+")
-    p.add_argument("--scenes", type=int, default=24, help="held-out scenes of 4 views")
-    p.add_argument("--seen", type=int, default=6, help="training scenes of 4 views from new viewpoints")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--json", help="append one record per model (JSON lines)")
-    a = p.parse_args()
-    torch.set_num_threads(a.threads)
-    t0 = time.perf_counter()
-    held = heldout_scenes(a.scenes, 4)
-    seen = training_scenes(a.seen, 4) if a.seen else []
-    print(f"rendered {a.scenes} held-out + {a.seen} seen scenes x 4 views in {time.perf_counter() - t0:.1f} s")
+    a, held, seen = heldout_models_cli(__doc__, default_scenes=24)
     for name in a.models:
         t0 = time.perf_counter()
         model = load(name).eval()
