@@ -50,12 +50,10 @@ def main() -> None:
     for name in a.models:
         t0 = time.perf_counter()
         model = load(name).eval()
-        first = min(6, a.scenes)
-        parts = [score_pairs(model, held[:first]), score_pairs(model, held[first:]) if a.scenes > first else None]
-        absrel = np.concatenate([x[0] for x in parts if x is not None])
-        rot = np.concatenate([x[1] for x in parts if x is not None])
+        absrel, rot = score_pairs(model, held)
         rec = {"model": name, f"heldout{a.scenes}": summary(absrel, rot)}
-        rec[f"heldout{first}_absrel"] = round(float(parts[0][0].mean()), 4)
+        first = min(6, a.scenes)  # score_pairs stacks the scenes in order, 4 x 3 ordered pairs each
+        rec[f"heldout{first}_absrel"] = round(float(absrel[: 12 * first].mean()), 4)
         if seen:
             rec[f"seen{a.seen}"] = summary(*score_pairs(model, seen))
         rec["seconds"] = round(time.perf_counter() - t0, 1)

@@ -150,7 +150,7 @@ def main(argv=None) -> int:
         "--pairwise-run", required=True, action="append", help="repeat for stretches, each --init from the last"
     )
     p.add_argument("--monocular-run", required=True, action="append", help="repeat as --pairwise-run")
-    p.add_argument("--mono3r-run", required=True, action="append", help="repeat as --monocular-run")
+    p.add_argument("--mono3r-run", required=True, action="append", help="repeat as --pairwise-run")
     p.add_argument("--dust3r-run")
     p.add_argument("--data", default="", help="one line describing the training data")
     p.add_argument("--hardware", default="", help="one line describing where and in what precision it trained")
