@@ -36,8 +36,7 @@ METRICS = ("mAA@30", "RRA@15", "RTA@15")
 def sub_graph(pred: PairPredictions, pairs: list[tuple[int, int]]) -> PairPredictions:
     """The predictions of ``pairs`` (each must be among ``pred.edges``)."""
     index = {tuple(e): i for i, e in enumerate(pred.edges.tolist())}
-    sel = torch.tensor([index[p] for p in pairs])
-    return PairPredictions(pred.edges[sel], pred.pts1[sel], pred.pts2[sel], pred.conf1[sel], pred.conf2[sel])
+    return pred.select([index[p] for p in pairs])
 
 
 def main() -> None:

@@ -100,7 +100,9 @@ def test_min_conf_and_disconnected_graph():
     depth, K, c2w = _scene()
     pairs = _pairs(depth, K, c2w)
     keep = [e for e, (i, j) in enumerate(pairs.edges.tolist()) if 4 not in (i, j)]
-    sub = PairPredictions(pairs.edges[keep], pairs.pts1[keep], pairs.pts2[keep], pairs.conf1[keep], pairs.conf2[keep])
+    sub = pairs.select(keep)
+    assert sub.edges.tolist() == [pairs.edges.tolist()[e] for e in keep]
+    assert torch.equal(sub.conf2, pairs.conf2[keep]) and torch.equal(sub.pts1, pairs.pts1[keep])
     with pytest.raises(ValueError, match="appear in no pair"):
         global_align(sub, n_views=5)
     res = global_align(pairs, iters=2, min_conf=2.0)

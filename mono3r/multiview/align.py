@@ -75,6 +75,11 @@ class PairPredictions:
     def num_views(self) -> int:
         return int(self.edges.max()) + 1
 
+    def select(self, index) -> PairPredictions:
+        """The pairs at ``index`` (a list or tensor of pair indices, in that order), e.g. a
+        sub-graph of the pairs already computed."""
+        return PairPredictions(*(t[index] for t in (self.edges, self.pts1, self.pts2, self.conf1, self.conf2)))
+
 
 @dataclass
 class AlignResult:
