@@ -8,7 +8,8 @@ shift, and sky IoU (Mono3R-mini's monocular targets: <= 0.12, >= 0.95).
 or ``mono3r-mini`` (the shipped model's monocular branch). Held-out scenes are the first
 ``--scenes`` 4-view scenes of the eval split (:func:`mono3r.eval.heldout.heldout_scenes`);
 the figures on their first 6 and 12 are printed too, since the first 6 hold the hardest scenes
-and earlier runs were compared on them. ``--seen K`` also scores the first K training scenes
+and earlier runs were compared on them, and the AbsRel of each scene kind (indoor, object,
+outdoor) over all of them. ``--seen K`` also scores the first K training scenes
 from new viewpoints: the gap is what was learnt only for the scenes seen.
 """
 
@@ -19,7 +20,7 @@ import math
 
 from common import heldout_models_cli
 
-from mono3r.eval.heldout import evaluate_monocular
+from mono3r.eval.heldout import KINDS, evaluate_monocular
 from mono3r.models import Mono3R
 from mono3r.train.stages import stage_weights
 
@@ -53,12 +54,15 @@ def main() -> None:
     for name in a.models:
         model = load(name).eval()
         rec = {"model": name}
-        ends = sorted({min(6, a.scenes), min(12, a.scenes), a.scenes})
-        groups = [evaluate_monocular(model, held[lo:hi]) for lo, hi in zip([0, *ends], ends)]
-        for k, n in enumerate(ends):
-            r = _pooled(groups[: k + 1])
+        per_scene = [evaluate_monocular(model, [scene]) for scene in held]
+        for n in sorted({min(6, a.scenes), min(12, a.scenes), a.scenes}):
+            r = _pooled(per_scene[:n])
             rec[f"heldout{n}"], rec[f"heldout{n}_sky_iou"] = _r(r["absrel"]), _r(r["sky_iou"])
         rec[f"heldout{a.scenes}_views_with_sky"] = r["views_with_sky"]  # of 4 per scene: what the IoU averages
+        # Held-out scenes cycle through KINDS, so scene i is of kind KINDS[i % len(KINDS)].
+        rec[f"heldout{a.scenes}_absrel_by_kind"] = {
+            kind: _r(_pooled(per_scene[i :: len(KINDS)])["absrel"]) for i, kind in enumerate(KINDS) if i < a.scenes
+        }
         if seen:
             r = evaluate_monocular(model, seen)
             rec[f"seen{a.seen}"], rec[f"seen{a.seen}_sky_iou"] = _r(r["absrel"]), _r(r["sky_iou"])
