@@ -59,9 +59,11 @@ def main() -> None:
             r = _pooled(per_scene[:n])
             rec[f"heldout{n}"], rec[f"heldout{n}_sky_iou"] = _r(r["absrel"]), _r(r["sky_iou"])
         rec[f"heldout{a.scenes}_views_with_sky"] = r["views_with_sky"]  # of 4 per scene: what the IoU averages
-        # Held-out scenes cycle through KINDS, so scene i is of kind KINDS[i % len(KINDS)].
+        kinds = [scene[0].meta["kind"] for scene in held]
         rec[f"heldout{a.scenes}_absrel_by_kind"] = {
-            kind: _r(_pooled(per_scene[i :: len(KINDS)])["absrel"]) for i, kind in enumerate(KINDS) if i < a.scenes
+            kind: _r(_pooled([r for r, k in zip(per_scene, kinds) if k == kind])["absrel"])
+            for kind in KINDS
+            if kind in kinds
         }
         if seen:
             r = evaluate_monocular(model, seen)
