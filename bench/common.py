@@ -221,10 +221,11 @@ def rel_l2(a: torch.Tensor, b: torch.Tensor) -> float:
     return ((a.float() - b.float()).norm() / b.float().norm()).item()
 
 
-def heldout_models_cli(doc: str, default_scenes: int):
+def heldout_models_cli(doc: str, default_scenes: int, extra=None):
     """Arguments and scenes of the held-out scripts (``monocular_heldout``, ``pairwise_heldout``):
     ``(args, held-out scenes, seen scenes)``, 4 views each, from the eval split and, for
-    ``--seen``, the first training scenes from new viewpoints."""
+    ``--seen``, the first training scenes from new viewpoints. ``extra(parser)`` adds a
+    script's own arguments."""
     import argparse
 
     from mono3r.eval.heldout import heldout_scenes, training_scenes
@@ -235,6 +236,8 @@ def heldout_models_cli(doc: str, default_scenes: int):
     p.add_argument("--seen", type=int, default=6, help="training scenes of 4 views from new viewpoints")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", help="append one record per model (JSON lines)")
+    if extra is not None:
+        extra(p)
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()

@@ -2,15 +2,19 @@
 shift, and sky IoU (Mono3R-mini's monocular targets: <= 0.12, >= 0.95).
 
     python bench/monocular_heldout.py MODEL [MODEL ...] [--scenes 48] [--seen 6] [--threads 2] \
-        [--json out.jsonl]
+        [--json out.jsonl] [--worst K]
 
 ``MODEL``: a monocular run's ``state.safetensors`` (the mini architecture), a MoGe checkpoint,
 or ``mono3r-mini`` (the shipped model's monocular branch). Held-out scenes are the first
 ``--scenes`` 4-view scenes of the eval split (:func:`mono3r.eval.heldout.heldout_scenes`);
 the figures on their first 6 and 12 are printed too, since the first 6 hold the hardest scenes
 and earlier runs were compared on them, and the AbsRel of each scene kind (indoor, object,
-outdoor) over all of them. ``--seen K`` also scores the first K training scenes
-from new viewpoints: the gap is what was learnt only for the scenes seen.
+outdoor) over all of them. Beside the targets' AbsRel, whose scale and shift are a
+least-squares fit in depth, the 48 scenes' AbsRel after the fit weighted by ``1 / d*``
+(``heldout48_absrel_relative_fit``; :func:`mono3r.eval.heldout.scale_shift_absrel`) shows how much
+of the error is the fit's, on views that look at a surface centimetres away; ``--worst K`` prints
+the K views of highest AbsRel with both figures and how near their depth is. ``--seen K`` also
+scores the first K training scenes from new viewpoints: the gap is what was learnt only for the scenes seen.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 from common import heldout_models_cli
 
 from mono3r.eval.heldout import KINDS, evaluate_monocular
@@ -37,10 +42,36 @@ def _pooled(parts: list[dict]) -> dict:
     n_sky = sum(p["views_with_sky"] for p in sky)
     return {
         "absrel": sum(p["absrel"] * p["views"] for p in parts) / views,
+        "absrel_relative_fit": sum(p["absrel_relative_fit"] * p["views"] for p in parts) / views,
         "sky_iou": sum(p["sky_iou"] * p["views_with_sky"] for p in sky) / n_sky if n_sky else float("nan"),
         "views": views,
         "views_with_sky": n_sky,
     }
+
+
+def _worst_arg(p) -> None:
+    p.add_argument("--worst", type=int, default=0, help="also print the K held-out views of highest AbsRel")
+
+
+def _worst_views(per_scene: list[dict], held, k: int) -> list[dict]:
+    """The ``k`` held-out views of highest AbsRel, each with both fits' AbsRel and how near its
+    true depth is (median, share of valid pixels nearer than 0.3 scene units)."""
+    rows = []
+    for s, (r, views) in enumerate(zip(per_scene, held)):
+        for v, (e, e_rel) in enumerate(zip(r["absrel_per_view"], r["absrel_relative_fit_per_view"])):
+            d = views[v].depth[views[v].valid]
+            rows.append(
+                {
+                    "scene": s,
+                    "kind": views[0].meta["kind"],
+                    "view": v,
+                    "absrel": _r(e),
+                    "absrel_relative_fit": _r(e_rel),
+                    "depth_median": _r(float(np.median(d))),
+                    "share_nearer_0.3": _r(float(np.mean(d < 0.3))),
+                }
+            )
+    return sorted(rows, key=lambda x: -x["absrel"])[:k]
 
 
 def load(name: str):
@@ -50,7 +81,7 @@ def load(name: str):
 
 
 def main() -> None:
-    a, held, seen = heldout_models_cli(__doc__, default_scenes=48)
+    a, held, seen = heldout_models_cli(__doc__, default_scenes=48, extra=_worst_arg)
     for name in a.models:
         model = load(name).eval()
         rec = {"model": name}
@@ -59,6 +90,7 @@ def main() -> None:
             r = _pooled(per_scene[:n])
             rec[f"heldout{n}"], rec[f"heldout{n}_sky_iou"] = _r(r["absrel"]), _r(r["sky_iou"])
         rec[f"heldout{a.scenes}_views_with_sky"] = r["views_with_sky"]  # of 4 per scene: what the IoU averages
+        rec[f"heldout{a.scenes}_absrel_relative_fit"] = _r(r["absrel_relative_fit"])
         kinds = [scene[0].meta["kind"] for scene in held]
         rec[f"heldout{a.scenes}_absrel_by_kind"] = {
             kind: _r(_pooled([r for r, k in zip(per_scene, kinds) if k == kind])["absrel"])
@@ -69,6 +101,8 @@ def main() -> None:
             r = evaluate_monocular(model, seen)
             rec[f"seen{a.seen}"], rec[f"seen{a.seen}_sky_iou"] = _r(r["absrel"]), _r(r["sky_iou"])
         print(json.dumps(rec))
+        for w in _worst_views(per_scene, held, a.worst):
+            print(json.dumps(w))
         if a.json:
             with open(a.json, "a") as f:
                 f.write(json.dumps(rec) + "\n")

@@ -243,6 +243,26 @@ def test_score_pairs_scores_every_ordered_pair_once_and_evaluate_pairs_sums_it_u
     assert summary["rel_rot_median_deg"] == pytest.approx(np.median(rot[:, 2]))
 
 
+def test_scale_shift_absrel_relative_fit():
+    # a view staring at a surface 10 cm away, a room 4-5 m behind it; the near surface's
+    # prediction is off, the room's is exact up to scale and shift
+    gt = np.array([0.1, 0.1, 0.12] + [4.0] * 7 + [5.0] * 7).reshape(1, -1)
+    pred = 2 * gt + 1
+    pred[0, :3] = 2 * 0.3 + 1
+    valid = np.ones_like(gt, bool)
+    p, g = pred[valid], gt[valid]
+    for fit, w in (("depth", np.ones_like(g)), ("relative", 1 / g)):
+        a, b = np.polyfit(p, g, 1, w=w)  # polyfit minimises sum (w (a p + b - g))^2
+        want = np.mean(np.abs(a * p + b - g) / g)
+        assert scale_shift_absrel(pred, gt, valid, fit=fit) == pytest.approx(want, rel=1e-9)
+    depth_fit = scale_shift_absrel(pred, gt, valid)
+    rel_fit = scale_shift_absrel(pred, gt, valid, fit="relative")
+    assert rel_fit < 0.7 * depth_fit  # 0.0176 against 0.0265: the near pixels are no longer given up for the room
+    assert scale_shift_absrel(3 * gt - 1, gt, valid, fit="relative") == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(ValueError, match="fit 'disparity'"):
+        scale_shift_absrel(pred, gt, valid, fit="disparity")
+
+
 def test_heldout_depth_metrics_by_hand():
     gt = np.full((4, 4), 2.0)
     gt[:2] = 4.0

@@ -3,7 +3,8 @@
 Scenes come from the ``eval`` seed range (:mod:`mono3r.data.splits`), never trained on, with
 each scene's difficulty drawn from its seed as in training. Metrics:
 - monocular: depth AbsRel after a per-image least-squares scale and shift of the predicted
-  depth, and IoU of the predicted invalid region with the true sky;
+  depth (and, beside it, the same fit weighted by ``1 / d*``), and IoU of the predicted invalid
+  region with the true sky;
 - pairwise: per-pair depth AbsRel of view 1 (``pts1`` z) after per-view median scaling, and the
   pair's relative rotation: the confidence-weighted Umeyama fit of view 2's own pointmap (``pts1``
   of the pair ``(j, i)``) to its points in view 1's frame (``pts2`` of ``(i, j)``) is
@@ -60,11 +61,20 @@ def median_scaled_absrel(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) ->
     return float(np.mean(np.abs(s * p - g) / g))
 
 
-def scale_shift_absrel(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
-    """AbsRel after the least-squares ``a d + b`` fit of the prediction to the truth."""
+def scale_shift_absrel(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, fit: str = "depth") -> float:
+    """AbsRel ``mean |a d + b - d*| / d*`` over valid pixels after a least-squares fit of ``a, b``.
+
+    ``fit="depth"`` (the targets' metric) minimises ``sum (a d + b - d*)^2``: every pixel counts
+    by its depth error in scene units, so the far pixels steer the fit. ``fit="relative"``
+    minimises ``sum ((a d + b - d*) / d*)^2``, the squared version of what AbsRel scores: a view
+    that stares at a surface a few centimetres away is no longer fitted to the room behind it.
+    """
+    if fit not in ("depth", "relative"):
+        raise ValueError(f"fit {fit!r}: expected 'depth' or 'relative'")
     p, g = pred[valid].astype(np.float64), gt[valid].astype(np.float64)
-    A = np.stack([p, np.ones_like(p)], 1)
-    (a, b), *_ = np.linalg.lstsq(A, g, rcond=None)
+    w = 1 / g if fit == "relative" else np.ones_like(g)
+    A = np.stack([p, np.ones_like(p)], 1) * w[:, None]
+    (a, b), *_ = np.linalg.lstsq(A, g * w, rcond=None)
     return float(np.mean(np.abs(a * p + b - g) / g))
 
 
@@ -76,9 +86,11 @@ def sky_iou(pred_invalid: np.ndarray, gt_invalid: np.ndarray) -> float:
 
 @torch.no_grad()
 def evaluate_monocular(model, scenes: list[list[SyntheticView]]) -> dict:
-    """MoGe-architecture ``model`` on every view: mean AbsRel (scale+shift) and sky IoU (over
-    views that have sky in the truth or the prediction)."""
-    absrel, ious = [], []
+    """MoGe-architecture ``model`` on every view: mean AbsRel (scale+shift), the same after the
+    relatively weighted fit (``absrel_relative_fit``, :func:`scale_shift_absrel`), and sky IoU
+    (over views that have sky in the truth or the prediction); ``absrel_per_view`` and
+    ``absrel_relative_fit_per_view`` list both AbsRels view by view, scenes in order."""
+    absrel, absrel_rel, ious = [], [], []
     for views in scenes:
         img = torch.stack([torch.from_numpy(v.image).permute(2, 0, 1).float() / 255 for v in views])
         h, w = img.shape[-2:]
@@ -86,11 +98,15 @@ def evaluate_monocular(model, scenes: list[list[SyntheticView]]) -> dict:
         for k, v in enumerate(views):
             depth = out.points[k, ..., 2].numpy()
             absrel.append(scale_shift_absrel(depth, v.depth, v.valid))
+            absrel_rel.append(scale_shift_absrel(depth, v.depth, v.valid, fit="relative"))
             pred_inv = out.mask[k].numpy() <= 0.5
             if (~v.valid).any() or pred_inv.any():
                 ious.append(sky_iou(pred_inv, ~v.valid))
     return {
         "absrel": float(np.mean(absrel)),
+        "absrel_relative_fit": float(np.mean(absrel_rel)),
+        "absrel_per_view": absrel,
+        "absrel_relative_fit_per_view": absrel_rel,
         "sky_iou": float(np.mean(ious)) if ious else float("nan"),
         "views": len(absrel),
         "views_with_sky": len(ious),
