@@ -23,8 +23,10 @@ import json
 import math
 
 import numpy as np
+import torch
 from common import heldout_models_cli
 
+from mono3r.checkpoints.state_dict import atomic_write
 from mono3r.eval.heldout import KINDS, evaluate_monocular
 from mono3r.models import Mono3R
 from mono3r.train.stages import stage_weights
@@ -51,6 +53,32 @@ def _pooled(parts: list[dict]) -> dict:
 
 def _worst_arg(p) -> None:
     p.add_argument("--worst", type=int, default=0, help="also print the K held-out views of highest AbsRel")
+    p.add_argument(
+        "--figure",
+        help="PNG of the --worst views, a row each: image, true depth, fitted prediction (both on the "
+        "truth's 1st-99th percentile range), AbsRel per pixel (black 0, white >= 1); one MODEL only",
+    )
+
+
+@torch.no_grad()
+def _worst_figure(model, held, worst: list[dict], path: str) -> None:
+    """Draw :func:`_worst_views`' views (the targets' least-squares depth fit) into ``path``."""
+    import PIL.Image
+
+    rows = []
+    for w in worst:
+        v = held[w["scene"]][w["view"]]
+        img = torch.from_numpy(v.image).permute(2, 0, 1).float()[None] / 255
+        pred = model(img, math.ceil(img.shape[-2] * img.shape[-1] / 196)).points[0, ..., 2].numpy().astype(np.float64)
+        g, ok = v.depth.astype(np.float64), v.valid
+        (a, b), *_ = np.linalg.lstsq(np.stack([pred[ok], np.ones(ok.sum())], 1), g[ok], rcond=None)
+        fit = a * pred + b
+        lo, hi = np.percentile(g[ok], [1, 99])
+        err = np.where(ok, np.abs(fit - g) / np.where(ok, g, 1), 0)
+        gray = [np.clip((d - lo) / max(hi - lo, 1e-9), 0, 1) for d in (np.where(ok, g, hi), fit)] + [np.clip(err, 0, 1)]
+        panels = [np.repeat((x[..., None] * 255).astype(np.uint8), 3, -1) for x in gray]
+        rows.append(np.concatenate([v.image, *panels], 1))
+    atomic_write(path, lambda tmp: PIL.Image.fromarray(np.concatenate(rows, 0)).save(tmp, format="PNG"))
 
 
 def _worst_views(per_scene: list[dict], held, k: int) -> list[dict]:
@@ -82,6 +110,8 @@ def load(name: str):
 
 def main() -> None:
     a, held, seen = heldout_models_cli(__doc__, default_scenes=48, extra=_worst_arg)
+    if a.figure and (len(a.models) != 1 or a.worst < 1):
+        raise SystemExit("--figure draws the --worst K (K >= 1) views of a single MODEL")
     for name in a.models:
         model = load(name).eval()
         rec = {"model": name}
@@ -101,8 +131,11 @@ def main() -> None:
             r = evaluate_monocular(model, seen)
             rec[f"seen{a.seen}"], rec[f"seen{a.seen}_sky_iou"] = _r(r["absrel"]), _r(r["sky_iou"])
         print(json.dumps(rec))
-        for w in _worst_views(per_scene, held, a.worst):
+        worst = _worst_views(per_scene, held, a.worst)
+        for w in worst:
             print(json.dumps(w))
+        if a.figure:
+            _worst_figure(model, held, worst, a.figure)
         if a.json:
             with open(a.json, "a") as f:
                 f.write(json.dumps(rec) + "\n")
