@@ -240,9 +240,12 @@ def _cmd_train(args) -> int:
         refiner_width=args.refiner_width,
         match_weight=args.match_weight,
         refiner_anchor=args.refiner_anchor,
+        local_weight=args.local_loss_weight,
     )
     if args.match_weight and args.stage != "pairwise":
         raise ValueError("--match-weight applies to --stage pairwise only (it supervises its cross-attention)")
+    if args.local_loss_weight and args.stage != "monocular":
+        raise ValueError("--local-loss-weight applies to --stage monocular only (a term of MoGe's objective)")
 
     if args.stage == "pairwise":
         task = PairwiseTask(spec, stage_weights(args.init, "pairwise") if args.init else None)
@@ -630,6 +633,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="pairwise: weight of a cross-attention correspondence loss (each decoder block's attention of a "
         "token on the other view's token it sees, from the ground truth; 0: DUSt3R's loss alone)",
+    )
+    tr.add_argument(
+        "--local-loss-weight",
+        type=_non_negative_float,
+        default=0.0,
+        help="monocular: weight of MoGe's multi-scale local points loss (per image patch of a 4 x 4 and an "
+        "8 x 8 grid, its own scale and 3D shift; 0: the global and mask terms alone, as the shipped branch)",
     )
     tr.add_argument(
         "--train-decoder-blocks",

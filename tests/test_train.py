@@ -29,7 +29,7 @@ from mono3r.train import (
     train,
 )
 from mono3r.train.loop import lr_factor
-from mono3r.train.losses import fit_scale_zshift
+from mono3r.train.losses import fit_scale_zshift, local_points_loss
 
 
 @pytest.fixture(scope="module")
@@ -218,6 +218,19 @@ def test_monocular_stage_learns(data, tmp_path):
     assert load_monocular(tmp_path / "model.safetensors").version == 1
 
 
+def test_monocular_stage_with_local_loss_logs_it(data, tmp_path, capsys):
+    from mono3r.cli import main
+
+    task = MonocularTask(StageSpec("monocular", local_weight=0.5), load_monocular(tiny_checkpoints()["monocular"]))
+    cfg = TrainConfig(out=str(tmp_path), steps=2, batch_size=2, lr=1e-3, warmup=1, log_every=1)
+    res = train(task, _pairs(data), cfg, resume=False, progress=False)
+    assert all(h["local"] > 0 for h in res["history"])
+    assert StageSpec("monocular").to_dict() == StageSpec("monocular", local_weight=0.0).to_dict()  # old states resume
+    args = ["train", "--data", str(data), "--out", str(tmp_path / "r"), "--steps", "1", "--local-loss-weight", "1"]
+    assert main(args + ["--stage", "pairwise"]) == 2
+    assert "--local-loss-weight applies to --stage monocular only" in capsys.readouterr().err
+
+
 def test_mini_configs_fit_the_size_budget():
     from mono3r.models import PairwiseNet
     from mono3r.models.monocular import MoGeV1
@@ -264,6 +277,39 @@ def test_moge_loss_zero_for_perfect_prediction_and_counts_mask_errors():
     shifted = pred.clone()
     shifted[..., 0] += 0.1  # an x shift is not an allowed affine freedom: it costs
     assert moge_loss(shifted, valid.float(), gt, valid).points.item() > 1e-3
+
+
+def test_local_points_loss_sees_a_region_the_global_fit_hides():
+    g = torch.Generator().manual_seed(3)
+    gt = torch.rand(2, 32, 32, 3, generator=g) + torch.tensor([0, 0, 2.0])
+    valid = torch.ones(2, 32, 32, dtype=torch.bool)  # cells of 8 x 8 and 4 x 4 pixels
+    # every 4 x 4-grid cell its own scale and 3D shift: exact for both grids (an 8 x 8 cell lies
+    # inside one 4 x 4 cell), far from one global affine fit
+    s = 0.5 + torch.rand(2, 4, 1, 4, 1, 1, generator=g)
+    t = torch.rand(2, 4, 1, 4, 1, 3, generator=g)
+    per_cell = (gt.reshape(2, 4, 8, 4, 8, 3) * s + t).reshape(2, 32, 32, 3)
+    assert local_points_loss(per_cell, gt, valid).item() < 1e-6
+    assert moge_loss(per_cell, valid.float(), gt, valid).points.item() > 0.05
+    # invariant to a global scale and 3D shift; a wrong shape inside a cell costs
+    assert local_points_loss(3 * gt + torch.tensor([1.0, -2, 0.5]), gt, valid).item() < 1e-6
+    bent = gt.clone()
+    bent[:, :8, :8, 2] += torch.linspace(0, 1, 8)[None, :, None]
+    assert local_points_loss(bent, gt, valid).item() > 1e-3
+    # cells with fewer than min_valid valid pixels are left out; none left: 0 with a gradient path
+    sparse = valid.clone()
+    sparse[:, :8, :8] = False
+    assert local_points_loss(bent, gt, sparse).item() < 1e-6
+    pred = bent.clone().requires_grad_(True)
+    none = local_points_loss(pred, gt, torch.zeros_like(valid))
+    none.backward()
+    assert none.item() == 0.0 and pred.grad is not None
+    with pytest.raises(ValueError, match="grid 5"):
+        local_points_loss(gt, gt, valid, grids=(5,))
+    res = moge_loss(bent, valid.float(), gt, valid, local_weight=2.0)
+    assert res.local is not None and res.total.item() == pytest.approx(
+        moge_loss(bent, valid.float(), gt, valid).total.item() + 2 * res.local.item(), rel=1e-5
+    )
+    assert moge_loss(bent, valid.float(), gt, valid).local is None  # off by default
 
 
 def test_lr_schedule_warmup_then_cosine():

@@ -133,11 +133,59 @@ def fit_scale_zshift(
     return s.float(), t.float()
 
 
+def _grid_patches(x: torch.Tensor, g: int) -> torch.Tensor:
+    """``(B, H, W, C)`` -> ``(B g g, H W / g^2, C)``: the pixels of each cell of a ``g x g`` grid."""
+    b, h, w, c = x.shape
+    return x.reshape(b, g, h // g, g, w // g, c).permute(0, 1, 3, 2, 4, 5).reshape(b * g * g, -1, c)
+
+
+def local_points_loss(
+    points: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, grids: tuple[int, ...] = (4, 8), min_valid: int = 16
+) -> torch.Tensor:
+    """Multi-scale local geometry loss: each image cut into a ``g x g`` grid of patches per ``g`` in
+    ``grids``; in each patch the prediction gets its own scale ``s > 0`` and 3D shift ``t``
+    (weighted least squares, weights ``1 / z_q``, differentiable as in :func:`fit_scale_zshift`)
+    and pays ``mean |s p + t - q|_1 / z_q``. The mean over patches with at least ``min_valid``
+    valid pixels, averaged over the grids; 0 when no patch has that many.
+
+    ``points, gt (B, H, W, 3)`` camera-frame points, ``valid (B, H, W)`` bool; ``H`` and ``W``
+    divisible by every ``g``. MoGe-v1 draws its local regions as 3D balls around sampled pixels,
+    their radius a fraction of the anchor's depth; image-grid patches are our simpler stand-in:
+    both ask that a region's shape be right up to its own scale and shift, which the global
+    fit alone cannot see in a small region beside a large one.
+    """
+    b, h, w, _ = points.shape
+    per_grid = []
+    for g in grids:
+        if h % g or w % g:
+            raise ValueError(f"grid {g}: the {h} x {w} image does not divide into {g} x {g} patches")
+
+        p, q = _grid_patches(points.double(), g), _grid_patches(gt.double(), g)
+        v = _grid_patches(valid[..., None], g).squeeze(-1)
+        wt = v.double() / q[..., 2].clamp_min(1e-6)
+        sw = wt.sum(1, keepdim=True).clamp_min(1e-12)
+        p_mean = (wt[..., None] * p).sum(1, keepdim=True) / sw[..., None]
+        q_mean = (wt[..., None] * q).sum(1, keepdim=True) / sw[..., None]
+        dp, dq = p - p_mean, q - q_mean
+        scale = (wt * (dp * dq).sum(-1)).sum(1) / (wt * (dp * dp).sum(-1)).sum(1).clamp_min(1e-18)
+        scale = scale.clamp_min(1e-6)[:, None, None]  # a mirrored fit is refused, as globally
+        err = (scale * dp + q_mean - q).abs().sum(-1) / q[..., 2].clamp_min(1e-6)
+        n = v.sum(1)
+        use = n >= min_valid
+        if use.any():
+            per_patch = (err * v).sum(1)[use] / n[use]
+            per_grid.append(per_patch.mean())
+    if not per_grid:
+        return points.sum() * 0.0
+    return torch.stack(per_grid).mean().float()
+
+
 @dataclass
 class MonoLossOutput:
     total: torch.Tensor
     points: torch.Tensor
     mask: torch.Tensor
+    local: torch.Tensor | None = None
 
 
 def moge_loss(
@@ -147,6 +195,7 @@ def moge_loss(
     valid: torch.Tensor,
     mask_weight: float = 1.0,
     anchor_weight: float = 0.1,
+    local_weight: float = 0.0,
 ) -> MonoLossOutput:
     """MoGe-v1's objective on affine-invariant points.
 
@@ -155,7 +204,9 @@ def moge_loss(
     sky). Points: ``mean |s p + t e_z - q|_1 / z_q`` over valid pixels after the robust
     scale/z-shift fit of :func:`fit_scale_zshift`. Mask: squared error of the raw mask against
     ``valid`` (1 valid, 0 sky), over all pixels. Plus ``anchor_weight * (mean log z)^2``, a
-    gauge term that keeps the scale-free prediction's scale near 1.
+    gauge term that keeps the scale-free prediction's scale near 1. With ``local_weight > 0``,
+    plus that times :func:`local_points_loss` (MoGe's multi-scale local term; off by default,
+    which every shipped branch was trained with).
     """
     b = points.shape[0]
     p, q, v = points.reshape(b, -1, 3).float(), gt.reshape(b, -1, 3).float(), valid.reshape(b, -1)
@@ -169,7 +220,12 @@ def moge_loss(
     # vanish). This term fixes that gauge at mean log z = 0 and leaves the shape alone.
     log_z = torch.log(p[..., 2].clamp_min(1e-12))
     anchor = (_masked_mean(log_z, v.to(log_z.dtype)) ** 2) * anchor_weight
-    return MonoLossOutput(lp + mask_weight * lm + anchor, lp, lm)
+    total = lp + mask_weight * lm + anchor
+    local = None
+    if local_weight > 0:
+        local = local_points_loss(points, gt, valid)
+        total = total + local_weight * local
+    return MonoLossOutput(total, lp, lm, local)
 
 
 # ---------------------------------------------------------------------- cross-view attention supervision

@@ -161,6 +161,7 @@ class StageSpec:
     # mono3r stage: RefinerConfig.anchor ("sim3": updates keep pose and scale); None: the given
     # refiner's own (a new refiner: "none", the paper's)
     refiner_anchor: str | None = None
+    local_weight: float = 0.0  # monocular stage: weight of the multi-scale local points loss
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -173,6 +174,8 @@ class StageSpec:
             del d["match_weight"]
         if d["refiner_anchor"] is None:
             del d["refiner_anchor"]
+        if d["local_weight"] == 0.0:
+            del d["local_weight"]
         return d
 
 
@@ -252,8 +255,11 @@ class MonocularTask(Task):
         gt = depth_to_points(depth, K)
         h, w = img.shape[-2:]
         out = self.forward(img, math.ceil(h * w / 196))
-        res = moge_loss(out.points, out.mask, gt, valid)
-        return res.total, {"points": res.points.item(), "mask": res.mask.item()}
+        res = moge_loss(out.points, out.mask, gt, valid, local_weight=self.spec.local_weight)
+        logged = {"points": res.points.item(), "mask": res.mask.item()}
+        if res.local is not None:
+            logged["local"] = res.local.item()
+        return res.total, logged
 
     def export(self, path):
         from ..checkpoints.moge import save_monocular
