@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 from torch import nn
@@ -163,19 +163,16 @@ class StageSpec:
     refiner_anchor: str | None = None
     local_weight: float = 0.0  # monocular stage: weight of the multi-scale local points loss
 
+    # Fields added after the first training states were written: left out of ``to_dict`` while at
+    # their default, so those states (which lack them) still match and resume.
+    LATER_FIELDS = ("fusion", "refiner_width", "match_weight", "refiner_anchor", "local_weight")
+
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
-        # states written before these fields existed stay resumable
-        if d["fusion"] == "refine":
-            del d["fusion"]
-        if d["refiner_width"] == 1.0:
-            del d["refiner_width"]
-        if d["match_weight"] == 0.0:
-            del d["match_weight"]
-        if d["refiner_anchor"] is None:
-            del d["refiner_anchor"]
-        if d["local_weight"] == 0.0:
-            del d["local_weight"]
+        defaults = {f.name: f.default for f in fields(self)}
+        for name in self.LATER_FIELDS:
+            if d[name] == defaults[name]:
+                del d[name]
         return d
 
 
