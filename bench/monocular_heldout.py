@@ -23,11 +23,10 @@ import json
 import math
 
 import numpy as np
-import torch
 from common import heldout_models_cli
 
 from mono3r.checkpoints.state_dict import atomic_write
-from mono3r.eval.heldout import KINDS, evaluate_monocular
+from mono3r.eval.heldout import KINDS, evaluate_monocular, predict_monocular, scale_shift_fit
 from mono3r.models import Mono3R
 from mono3r.train.stages import stage_weights
 
@@ -60,7 +59,6 @@ def _worst_arg(p) -> None:
     )
 
 
-@torch.no_grad()
 def _worst_figure(model, held, worst: list[dict], path: str) -> None:
     """Draw :func:`_worst_views`' views (the targets' least-squares depth fit) into ``path``."""
     import PIL.Image
@@ -68,10 +66,9 @@ def _worst_figure(model, held, worst: list[dict], path: str) -> None:
     rows = []
     for w in worst:
         v = held[w["scene"]][w["view"]]
-        img = torch.from_numpy(v.image).permute(2, 0, 1).float()[None] / 255
-        pred = model(img, math.ceil(img.shape[-2] * img.shape[-1] / 196)).points[0, ..., 2].numpy().astype(np.float64)
+        pred = predict_monocular(model, [v]).points[0, ..., 2].numpy().astype(np.float64)
         g, ok = v.depth.astype(np.float64), v.valid
-        (a, b), *_ = np.linalg.lstsq(np.stack([pred[ok], np.ones(ok.sum())], 1), g[ok], rcond=None)
+        a, b = scale_shift_fit(pred, g, ok)
         fit = a * pred + b
         lo, hi = np.percentile(g[ok], [1, 99])
         err = np.where(ok, np.abs(fit - g) / np.where(ok, g, 1), 0)

@@ -61,8 +61,8 @@ def median_scaled_absrel(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) ->
     return float(np.mean(np.abs(s * p - g) / g))
 
 
-def scale_shift_absrel(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, fit: str = "depth") -> float:
-    """AbsRel ``mean |a d + b - d*| / d*`` over valid pixels after a least-squares fit of ``a, b``.
+def scale_shift_fit(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, fit: str = "depth") -> tuple[float, float]:
+    """``(a, b)`` of the least-squares fit ``a d + b ≈ d*`` over valid pixels.
 
     ``fit="depth"`` (the targets' metric) minimises ``sum (a d + b - d*)^2``: every pixel counts
     by its depth error in scene units, so the far pixels steer the fit. ``fit="relative"``
@@ -75,6 +75,13 @@ def scale_shift_absrel(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, fit:
     w = 1 / g if fit == "relative" else np.ones_like(g)
     A = np.stack([p, np.ones_like(p)], 1) * w[:, None]
     (a, b), *_ = np.linalg.lstsq(A, g * w, rcond=None)
+    return float(a), float(b)
+
+
+def scale_shift_absrel(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, fit: str = "depth") -> float:
+    """AbsRel ``mean |a d + b - d*| / d*`` over valid pixels after :func:`scale_shift_fit`."""
+    a, b = scale_shift_fit(pred, gt, valid, fit)
+    p, g = pred[valid].astype(np.float64), gt[valid].astype(np.float64)
     return float(np.mean(np.abs(a * p + b - g) / g))
 
 
@@ -85,6 +92,15 @@ def sky_iou(pred_invalid: np.ndarray, gt_invalid: np.ndarray) -> float:
 
 
 @torch.no_grad()
+def predict_monocular(model, views: list[SyntheticView]):
+    """MoGe-architecture ``model``'s output on the views' images (``[0, 1]``, as MoGe takes them),
+    at 196 pixels per token."""
+    img = torch.stack([torch.from_numpy(v.image).permute(2, 0, 1).float() / 255 for v in views])
+    h, w = img.shape[-2:]
+    return model(img, math.ceil(h * w / 196))
+
+
+@torch.no_grad()
 def evaluate_monocular(model, scenes: list[list[SyntheticView]]) -> dict:
     """MoGe-architecture ``model`` on every view: mean AbsRel (scale+shift), the same after the
     relatively weighted fit (``absrel_relative_fit``, :func:`scale_shift_absrel`), and sky IoU
@@ -92,9 +108,7 @@ def evaluate_monocular(model, scenes: list[list[SyntheticView]]) -> dict:
     ``absrel_relative_fit_per_view`` list both AbsRels view by view, scenes in order."""
     absrel, absrel_rel, ious = [], [], []
     for views in scenes:
-        img = torch.stack([torch.from_numpy(v.image).permute(2, 0, 1).float() / 255 for v in views])
-        h, w = img.shape[-2:]
-        out = model(img, math.ceil(h * w / 196))
+        out = predict_monocular(model, views)
         for k, v in enumerate(views):
             depth = out.points[k, ..., 2].numpy()
             absrel.append(scale_shift_absrel(depth, v.depth, v.valid))
