@@ -159,17 +159,17 @@ def local_points_loss(
     for g in grids:
         if h % g or w % g:
             raise ValueError(f"grid {g}: the {h} x {w} image does not divide into {g} x {g} patches")
-
         p, q = _grid_patches(points.double(), g), _grid_patches(gt.double(), g)
         v = _grid_patches(valid[..., None], g).squeeze(-1)
-        wt = v.double() / q[..., 2].clamp_min(1e-6)
+        inv_z = 1 / q[..., 2].clamp_min(1e-6)
+        wt = v.double() * inv_z
         sw = wt.sum(1, keepdim=True).clamp_min(1e-12)
         p_mean = (wt[..., None] * p).sum(1, keepdim=True) / sw[..., None]
         q_mean = (wt[..., None] * q).sum(1, keepdim=True) / sw[..., None]
         dp, dq = p - p_mean, q - q_mean
         scale = (wt * (dp * dq).sum(-1)).sum(1) / (wt * (dp * dp).sum(-1)).sum(1).clamp_min(1e-18)
         scale = scale.clamp_min(1e-6)[:, None, None]  # a mirrored fit is refused, as globally
-        err = (scale * dp + q_mean - q).abs().sum(-1) / q[..., 2].clamp_min(1e-6)
+        err = (scale * dp + q_mean - q).abs().sum(-1) * inv_z
         n = v.sum(1)
         use = n >= min_valid
         if use.any():
