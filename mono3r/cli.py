@@ -241,11 +241,14 @@ def _cmd_train(args) -> int:
         match_weight=args.match_weight,
         refiner_anchor=args.refiner_anchor,
         local_weight=args.local_loss_weight,
+        backbone_depth=args.backbone_depth,
     )
     if args.match_weight and args.stage != "pairwise":
         raise ValueError("--match-weight applies to --stage pairwise only (it supervises its cross-attention)")
     if args.local_loss_weight and args.stage != "monocular":
         raise ValueError("--local-loss-weight applies to --stage monocular only (a term of MoGe's objective)")
+    if args.backbone_depth is not None and args.stage != "monocular":
+        raise ValueError("--backbone-depth applies to --stage monocular only (it grows the DINOv2 backbone)")
 
     if args.stage == "pairwise":
         task = PairwiseTask(spec, stage_weights(args.init, "pairwise") if args.init else None)
@@ -633,6 +636,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         help="pairwise: weight of a cross-attention correspondence loss (each decoder block's attention of a "
         "token on the other view's token it sees, from the ground truth; 0: DUSt3R's loss alone)",
+    )
+    tr.add_argument(
+        "--backbone-depth",
+        type=_int_at_least(1),
+        default=None,
+        help="monocular: grow the backbone to D blocks, a multiple of its depth (the mini one has 6): each "
+        "trained block is followed by new ones that start as the identity (mono3r.train.grow); default: as given",
     )
     tr.add_argument(
         "--local-loss-weight",

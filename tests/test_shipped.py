@@ -161,6 +161,15 @@ def test_ship_keeps_the_baseline_the_same_network_under_a_new_model(fake_weights
     assert all(torch.equal(got[k], v.half().float()) for k, v in newer.state_dict().items())
     assert not torch.equal(got[name], model.monocular.state_dict()[name].half().float())
     assert torch.equal(swapped.refiner.delta_head[-1].weight, shipped.refiner.delta_head[-1].weight)
+    # a branch grown deeper (mono3r.train.grow) has other shapes: it is put in whole
+    from mono3r.train.grow import deepen_monocular
+
+    depth = len(newer.backbone.blocks)
+    save_monocular(deepen_monocular(newer, depth + 2), runs["monocular"] / "model.safetensors")
+    ship(runs["pairwise"], runs["monocular"], runs["mono3r_more"], out=folder, swap_monocular=True)
+    deeper = Mono3R.pretrained().monocular
+    assert len(deeper.backbone.blocks) == depth + 2
+    assert deeper.config["intermediate_layers"] != newer.intermediate_layers
 
 
 def test_untrained_refiner_is_labelled_pairwise_only(scene_dir):

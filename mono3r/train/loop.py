@@ -214,7 +214,7 @@ def train(task: Task, dataset, cfg: TrainConfig, resume: bool = True, progress: 
 def _save(task: Task, opt, pos: Position, arch: dict, out: Path, history: list, rank: int) -> None:
     if rank != 0:
         return
-    save_train_state(out / "state.safetensors", task.model, opt, pos, arch)
+    save_train_state(out / "state.safetensors", task.model, opt, pos, arch, task.model_config())
     task.export(out / "model.safetensors")
     atomic_write(out / "run.json", lambda t: Path(t).write_text(json.dumps({"position": asdict(pos), **arch})))
     if history:

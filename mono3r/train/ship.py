@@ -111,7 +111,8 @@ def ship(
         state = next((f for f in (last / "state.safetensors", last / "model.safetensors") if f.is_file()), None)
         if state is None:
             raise FileNotFoundError(f"{last}: no state.safetensors or model.safetensors to swap in")
-        model.monocular.load_state_dict(stage_weights(state, "monocular").state_dict())
+        # the module itself, not its tensors: a grown backbone (train.grow) has other shapes
+        model.monocular = stage_weights(state, "monocular").requires_grad_(False).eval()
         recipe["monocular_swapped_in"] = (
             f"the monocular branch is {state}'s, put in after the mono3r stage, whose refiner "
             "trained against an earlier monocular branch"

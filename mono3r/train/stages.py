@@ -72,13 +72,16 @@ def stage_weights(path, kind: str) -> nn.Module:
     in any format its reader takes, or the weights of a training state (``OUT/state.safetensors``
     of a run of that stage, the mini architecture; its optimizer and position are ignored)."""
     from ..checkpoints import load_monocular, load_pairwise
-    from .state import is_train_state, load_state_weights
+    from .state import is_train_state, load_state_weights, state_model_config
 
     if kind not in ("pairwise", "monocular"):
         raise ValueError(f"kind {kind!r}: expected 'pairwise' or 'monocular'")
     if not is_train_state(path):
         return load_pairwise(path) if kind == "pairwise" else load_monocular(path)
-    model = PairwiseNet(MINI_PAIRWISE) if kind == "pairwise" else MoGeV1(**MINI_MONOCULAR)
+    if kind == "pairwise":
+        model = PairwiseNet(MINI_PAIRWISE)
+    else:  # a grown backbone's state records its config; older states are of the mini one
+        model = MoGeV1(**(state_model_config(path) or MINI_MONOCULAR))
     return load_state_weights(path, model)
 
 
@@ -162,10 +165,11 @@ class StageSpec:
     # refiner's own (a new refiner: "none", the paper's)
     refiner_anchor: str | None = None
     local_weight: float = 0.0  # monocular stage: weight of the multi-scale local points loss
+    backbone_depth: int | None = None  # monocular stage: grow the backbone to this many blocks (train.grow)
 
     # Fields added after the first training states were written: left out of ``to_dict`` while at
     # their default, so those states (which lack them) still match and resume.
-    LATER_FIELDS = ("fusion", "refiner_width", "match_weight", "refiner_anchor", "local_weight")
+    LATER_FIELDS = ("fusion", "refiner_width", "match_weight", "refiner_anchor", "local_weight", "backbone_depth")
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -192,6 +196,12 @@ class Task:
 
     def export(self, path) -> None:
         raise NotImplementedError
+
+    def model_config(self) -> dict | None:
+        """The architecture a training state records beside its weights, for stages whose model
+        is not fixed by the mini config (the monocular stage: a grown backbone, or any MoGe-1
+        network given as ``init``); None where the stage's state has always been read as mini."""
+        return None
 
     def kind(self) -> str:
         return self.spec.stage
@@ -243,7 +253,14 @@ class MonocularTask(Task):
     def __init__(self, spec: StageSpec, init: MoGeV1 | None = None):
         self.spec = spec
         self.model = init if init is not None else MoGeV1(**MINI_MONOCULAR)
+        if spec.backbone_depth is not None:
+            from .grow import deepen_monocular
+
+            self.model = deepen_monocular(self.model, spec.backbone_depth)
         self.model.requires_grad_(True)
+
+    def model_config(self) -> dict:
+        return self.model.config
 
     def loss(self, v1, v2, device):
         # View 1 of each pair: over an epoch every view appears in that role anyway.

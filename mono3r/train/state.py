@@ -5,7 +5,9 @@ weights of one step with the optimizer of another. Nothing is unpickled on load.
 
 Tensor names: ``model.<state-dict key>``, ``optim.<param index>.<state key>`` (AdamW:
 ``step``, ``exp_avg``, ``exp_avg_sq``), ``rng.torch`` (the CPU generator's state).
-Header ``mono3r_train``: ``{"step", "epoch", "batch", "config", "param_groups"}``.
+Header ``mono3r_train``: ``{"step", "epoch", "batch", "config", "param_groups"}``, and
+``"model_config"`` (the constructor arguments of the model) where the stage's model is not fixed
+by its name (a grown monocular backbone).
 """
 
 from __future__ import annotations
@@ -34,7 +36,9 @@ class Position:
     batch: int = 0
 
 
-def save_train_state(path, model: nn.Module, opt: torch.optim.Optimizer, pos: Position, config: dict) -> Path:
+def save_train_state(
+    path, model: nn.Module, opt: torch.optim.Optimizer, pos: Position, config: dict, model_config: dict | None = None
+) -> Path:
     aliases = alias_groups(model)
     tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items() if k not in aliases}
     sd = opt.state_dict()
@@ -45,6 +49,8 @@ def save_train_state(path, model: nn.Module, opt: torch.optim.Optimizer, pos: Po
     tensors["rng.torch"] = torch.get_rng_state()
     groups = [{k: v for k, v in g.items() if k != "params"} | {"params": g["params"]} for g in sd["param_groups"]]
     header = {"step": pos.step, "epoch": pos.epoch, "batch": pos.batch, "config": config, "param_groups": groups}
+    if model_config is not None:
+        header["model_config"] = model_config
     meta = {HEADER_KEY: json.dumps(header)}
     return atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata=meta))
 
@@ -56,6 +62,19 @@ def is_train_state(path) -> bool:
             return HEADER_KEY in (f.metadata() or {})
     except (SafetensorError, OSError, ValueError):  # not safetensors: the checkpoint readers say why
         return False
+
+
+def state_model_config(path) -> dict | None:
+    """The ``model_config`` a training state records (see the module docstring), or None."""
+    _, meta = read_safetensors(path, prefix="rng.")  # the header, and no model or optimizer tensors
+    try:
+        header = json.loads(meta[HEADER_KEY])
+    except (KeyError, json.JSONDecodeError) as e:
+        raise CheckpointError(path, f"not a readable mono3r training state: {e}") from None
+    cfg = header.get("model_config")
+    if cfg is not None and not isinstance(cfg, dict):
+        raise CheckpointError(path, f"model_config in the header is {type(cfg).__name__}, expected an object")
+    return cfg
 
 
 def load_state_weights(path, model: nn.Module) -> nn.Module:
