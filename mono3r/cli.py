@@ -308,10 +308,12 @@ def _cmd_train(args) -> int:
         device=args.device,
         precision=args.precision,
         num_workers=args.workers,
-        refiner_lr_mult=args.refiner_lr_mult,
+        fresh_lr_mult=args.refiner_lr_mult * args.new_blocks_lr_mult,
     )
     if args.refiner_lr_mult != 1.0 and args.stage != "mono3r":
         raise ValueError("--refiner-lr-mult applies to --stage mono3r only (the other stages have no refiner)")
+    if args.new_blocks_lr_mult != 1.0 and (args.stage != "monocular" or args.backbone_depth is None):
+        raise ValueError("--new-blocks-lr-mult applies to --stage monocular with --backbone-depth (the new blocks)")
     from .io.outdir import folder_lock
 
     # A run folder is resumable on purpose: locked against a second run, not swapped.
@@ -643,6 +645,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="monocular: grow the backbone to D blocks, a multiple of its depth (the mini one has 6): each "
         "trained block is followed by new ones that start as the identity (mono3r.train.grow); default: as given",
+    )
+    tr.add_argument(
+        "--new-blocks-lr-mult",
+        type=_positive_float,
+        default=1.0,
+        help="monocular with --backbone-depth: the new blocks' learning rate as a multiple of --lr",
     )
     tr.add_argument(
         "--local-loss-weight",

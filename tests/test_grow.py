@@ -102,3 +102,23 @@ def test_states_without_a_recorded_architecture_read_as_the_mini_one():
     state = REPO_ROOT / "runs" / "monocular_47k_scenes" / "state.safetensors"
     assert state_model_config(state) is None  # written before architectures were recorded
     assert len(stage_weights(state, "monocular").backbone.blocks) == 6
+
+
+def test_new_blocks_alone_get_the_fresh_learning_rate(tmp_path, capsys):
+    from mono3r.cli import main
+    from mono3r.train.grow import new_block_indices
+    from mono3r.train.stages import param_groups
+
+    depth = len(_tiny().backbone.blocks)
+    task = MonocularTask(StageSpec("monocular", backbone_depth=depth + 3), _tiny())
+    assert task.new_blocks == new_block_indices(depth, depth + 3)
+    assert all(task.model.backbone.blocks[i].attn.proj.weight.abs().sum() == 0 for i in task.new_blocks)
+    groups = param_groups(task.model, 0.05, 10.0, task.fresh_prefixes())
+    fresh = {id(p) for g in groups if g["lr_mult"] == 10.0 for p in g["params"]}
+    names = {n for n, p in task.model.named_parameters() if id(p) in fresh}
+    assert names and all(n.split(".")[2] in {str(i) for i in task.new_blocks} for n in names)
+    assert len(names) == 14 * 3  # every tensor of the three new blocks, none of the trained ones
+    assert MonocularTask(StageSpec("monocular"), _tiny()).fresh_prefixes() == ()
+    args = ["train", "--stage", "monocular", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--steps", "1"]
+    assert main(args + ["--new-blocks-lr-mult", "10"]) == 2
+    assert "--new-blocks-lr-mult applies to --stage monocular with --backbone-depth" in capsys.readouterr().err

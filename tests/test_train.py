@@ -181,13 +181,13 @@ def test_refiner_lr_mult_scales_only_the_refiner(data, tmp_path):
     task = _mono3r_task(train_decoder_blocks=1)
     plain = param_groups(task.model, 0.05)
     assert len(plain) == 2 and all(g["lr_mult"] == 1.0 for g in plain)
-    groups = param_groups(task.model, 0.05, refiner_lr_mult=10.0)
+    groups = param_groups(task.model, 0.05, fresh_lr_mult=10.0)
     ids = {id(p): n for n, p in task.model.named_parameters()}
     for g in groups:
         names = [ids[id(p)] for p in g["params"]]
         assert all(n.startswith("refiner.") == (g["lr_mult"] == 10.0) for n in names)
     assert sum(len(g["params"]) for g in groups) == sum(len(g["params"]) for g in plain)
-    res = train(task, _pairs(data), _cfg(tmp_path, 2, refiner_lr_mult=10.0), resume=False, progress=False)
+    res = train(task, _pairs(data), _cfg(tmp_path, 2, fresh_lr_mult=10.0), resume=False, progress=False)
     rec = res["history"][-1]
     # the refinement diagnostics: P^0's unweighted error beside each iterate's
     assert {"reg_0", "reg_1", "reg_2"} <= set(rec) and all(np.isfinite(rec[k]) for k in ("reg_0", "reg_2"))

@@ -38,6 +38,13 @@ def new_blocks_after(old: int, new: int) -> list[int]:
     return [q + (i >= old - rem) for i in range(old)]
 
 
+def new_block_indices(old: int, new: int) -> list[int]:
+    """Indices of the new blocks in a backbone grown from ``old`` to ``new`` blocks."""
+    extra = new_blocks_after(old, new)
+    at = [i + sum(extra[:i]) for i in range(old)]
+    return [at[i] + j + 1 for i in range(old) for j in range(extra[i])]
+
+
 def deepen_monocular(model: MoGeV1, depth: int) -> MoGeV1:
     """A copy of ``model`` with a ``depth``-block backbone (``depth`` >= its current depth).
 

@@ -52,7 +52,9 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     precision: str = "auto"  # auto | fp32 | bf16
-    refiner_lr_mult: float = 1.0  # mono3r stage: the refiner's learning rate over the base rate
+    # learning rate of what the task trains from scratch (Task.fresh_prefixes: the mono3r stage's
+    # refiner, a grown monocular backbone's new blocks) over the base rate
+    fresh_lr_mult: float = 1.0
 
 
 def lr_factor(step: int, cfg: TrainConfig) -> float:
@@ -126,7 +128,7 @@ def train(task: Task, dataset, cfg: TrainConfig, resume: bool = True, progress: 
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
     model = task.model.to(device)
-    groups = param_groups(model, cfg.weight_decay, cfg.refiner_lr_mult)
+    groups = param_groups(model, cfg.weight_decay, cfg.fresh_lr_mult, task.fresh_prefixes())
     if not any(g["params"] for g in groups):
         raise ValueError("nothing to train: every parameter is frozen")
     opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95))

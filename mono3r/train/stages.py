@@ -122,18 +122,20 @@ def decoder_blocks_and_heads(net: PairwiseNet, k: int) -> list[nn.Module]:
     return mods
 
 
-def param_groups(model: nn.Module, weight_decay: float, refiner_lr_mult: float = 1.0) -> list[dict]:
+def param_groups(
+    model: nn.Module, weight_decay: float, fresh_lr_mult: float = 1.0, fresh: tuple[str, ...] = ("refiner.",)
+) -> list[dict]:
     """Trainable parameters in groups: with weight decay, and without it for norms, biases,
     tokens and position tables (1-D tensors and the named embeddings); with
-    ``refiner_lr_mult != 1`` the refiner's parameters (names ``refiner.*``, trained from scratch
-    while the rest is fine-tuned) form their own two groups, whose ``lr_mult`` scales the
-    schedule's learning rate."""
+    ``fresh_lr_mult != 1`` the parameters whose names start with one of ``fresh`` (trained from
+    scratch while the rest is fine-tuned: the refiner, a grown backbone's new blocks) form their
+    own two groups, whose ``lr_mult`` scales the schedule's learning rate."""
     groups: dict[tuple[bool, bool], list] = {}
     for name, p in model.named_parameters():
         if not p.requires_grad:
             continue
         skip = p.ndim <= 1 or any(s in name for s in ("token", "pos_embed", "position"))
-        own = refiner_lr_mult != 1.0 and name.startswith("refiner.")
+        own = fresh_lr_mult != 1.0 and name.startswith(fresh)
         groups.setdefault((own, skip), []).append(p)
     out = []
     for own in (False, True):
@@ -144,7 +146,7 @@ def param_groups(model: nn.Module, weight_decay: float, refiner_lr_mult: float =
                 {
                     "params": groups.get((own, skip), []),
                     "weight_decay": 0.0 if skip else weight_decay,
-                    "lr_mult": refiner_lr_mult if own else 1.0,
+                    "lr_mult": fresh_lr_mult if own else 1.0,
                 }
             )
     return out
@@ -196,6 +198,11 @@ class Task:
 
     def export(self, path) -> None:
         raise NotImplementedError
+
+    def fresh_prefixes(self) -> tuple[str, ...]:
+        """Names (prefixes) of the parameters this task trains from scratch while the rest is
+        fine-tuned; ``TrainConfig.fresh_lr_mult`` scales their learning rate."""
+        return ("refiner.",)
 
     def model_config(self) -> dict | None:
         """The architecture a training state records beside its weights, for stages whose model
@@ -253,11 +260,16 @@ class MonocularTask(Task):
     def __init__(self, spec: StageSpec, init: MoGeV1 | None = None):
         self.spec = spec
         self.model = init if init is not None else MoGeV1(**MINI_MONOCULAR)
+        self.new_blocks: list[int] = []
         if spec.backbone_depth is not None:
-            from .grow import deepen_monocular
+            from .grow import deepen_monocular, new_block_indices
 
+            self.new_blocks = new_block_indices(len(self.model.backbone.blocks), spec.backbone_depth)
             self.model = deepen_monocular(self.model, spec.backbone_depth)
         self.model.requires_grad_(True)
+
+    def fresh_prefixes(self) -> tuple[str, ...]:
+        return tuple(f"backbone.blocks.{i}." for i in self.new_blocks)
 
     def model_config(self) -> dict:
         return self.model.config
