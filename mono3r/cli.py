@@ -249,6 +249,8 @@ def _cmd_train(args) -> int:
         raise ValueError("--local-loss-weight applies to --stage monocular only (a term of MoGe's objective)")
     if args.backbone_depth is not None and args.stage != "monocular":
         raise ValueError("--backbone-depth applies to --stage monocular only (it grows the DINOv2 backbone)")
+    if args.new_blocks_lr_mult != 1.0 and (args.stage != "monocular" or args.backbone_depth is None):
+        raise ValueError("--new-blocks-lr-mult applies to --stage monocular with --backbone-depth (the new blocks)")
 
     if args.stage == "pairwise":
         task = PairwiseTask(spec, stage_weights(args.init, "pairwise") if args.init else None)
@@ -312,8 +314,6 @@ def _cmd_train(args) -> int:
     )
     if args.refiner_lr_mult != 1.0 and args.stage != "mono3r":
         raise ValueError("--refiner-lr-mult applies to --stage mono3r only (the other stages have no refiner)")
-    if args.new_blocks_lr_mult != 1.0 and (args.stage != "monocular" or args.backbone_depth is None):
-        raise ValueError("--new-blocks-lr-mult applies to --stage monocular with --backbone-depth (the new blocks)")
     from .io.outdir import folder_lock
 
     # A run folder is resumable on purpose: locked against a second run, not swapped.
