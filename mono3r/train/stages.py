@@ -70,7 +70,8 @@ STAGES = ("pairwise", "monocular", "mono3r")
 def stage_weights(path, kind: str) -> nn.Module:
     """A trained ``kind`` (``"pairwise"`` or ``"monocular"``) network from ``path``: a checkpoint
     in any format its reader takes, or the weights of a training state (``OUT/state.safetensors``
-    of a run of that stage, the mini architecture; its optimizer and position are ignored)."""
+    of a run of that stage: the architecture its header records, else the mini one; its
+    optimizer and position are ignored)."""
     from ..checkpoints import load_monocular, load_pairwise
     from .state import is_train_state, load_state_weights, state_model_config
 
@@ -80,7 +81,7 @@ def stage_weights(path, kind: str) -> nn.Module:
         return load_pairwise(path) if kind == "pairwise" else load_monocular(path)
     if kind == "pairwise":
         model = PairwiseNet(MINI_PAIRWISE)
-    else:  # a grown backbone's state records its config; older states are of the mini one
+    else:  # monocular states record their config (a grown backbone); older ones are all mini
         model = MoGeV1(**(state_model_config(path) or MINI_MONOCULAR))
     return load_state_weights(path, model)
 
