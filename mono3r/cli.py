@@ -643,8 +643,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--backbone-depth",
         type=_int_at_least(1),
         default=None,
-        help="monocular: grow the backbone to D blocks, a multiple of its depth (the mini one has 6): each "
-        "trained block is followed by new ones that start as the identity (mono3r.train.grow); default: as given",
+        help="monocular: grow the backbone to D >= its depth blocks (the mini one has 6): new blocks that "
+        "start as the identity follow the trained ones, the last first (mono3r.train.grow); default: as given",
     )
     tr.add_argument(
         "--new-blocks-lr-mult",

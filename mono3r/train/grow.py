@@ -38,10 +38,17 @@ def new_blocks_after(old: int, new: int) -> list[int]:
     return [q + (i >= old - rem) for i in range(old)]
 
 
+def trained_block_indices(old: int, new: int) -> list[int]:
+    """Where each of ``old`` trained blocks sits in a ``new``-block backbone: block ``i`` moves to
+    ``at[i]``, and its group (it and the new blocks after it) ends at ``at[i] + extra[i]``, with
+    ``extra = new_blocks_after(old, new)``."""
+    extra = new_blocks_after(old, new)
+    return [i + sum(extra[:i]) for i in range(old)]
+
+
 def new_block_indices(old: int, new: int) -> list[int]:
     """Indices of the new blocks in a backbone grown from ``old`` to ``new`` blocks."""
-    extra = new_blocks_after(old, new)
-    at = [i + sum(extra[:i]) for i in range(old)]
+    extra, at = new_blocks_after(old, new), trained_block_indices(old, new)
     return [at[i] + j + 1 for i in range(old) for j in range(extra[i])]
 
 
@@ -59,9 +66,7 @@ def deepen_monocular(model: MoGeV1, depth: int) -> MoGeV1:
         return model
     if depth < old:
         raise ValueError(f"backbone depth {depth}: the network already has {old} blocks (it can only grow)")
-    extra = new_blocks_after(old, depth)
-    # trained block i moves to index at[i]; its group (it and its new blocks) ends at at[i] + extra[i]
-    at = [i + sum(extra[:i]) for i in range(old)]
+    extra, at = new_blocks_after(old, depth), trained_block_indices(old, depth)
     config = dict(model.config)
     config["encoder_dims"] = dict(
         embed_dim=cfg.embed_dim,

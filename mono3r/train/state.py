@@ -6,8 +6,8 @@ weights of one step with the optimizer of another. Nothing is unpickled on load.
 Tensor names: ``model.<state-dict key>``, ``optim.<param index>.<state key>`` (AdamW:
 ``step``, ``exp_avg``, ``exp_avg_sq``), ``rng.torch`` (the CPU generator's state).
 Header ``mono3r_train``: ``{"step", "epoch", "batch", "config", "param_groups"}``, and
-``"model_config"`` (the constructor arguments of the model) where the stage's model is not fixed
-by its name (a grown monocular backbone).
+``"model_config"`` (the model's constructor arguments) for the stages whose architecture can
+vary (the monocular stage: any MoGe-1 network, a grown backbone included).
 """
 
 from __future__ import annotations
