@@ -2,7 +2,7 @@
 shift, and sky IoU (Mono3R-mini's monocular targets: <= 0.12, >= 0.95).
 
     python bench/monocular_heldout.py MODEL [MODEL ...] [--scenes 48] [--seen 6] [--threads 2] \
-        [--json out.jsonl] [--worst K]
+        [--json out.jsonl] [--worst K] [--tokens N]
 
 ``MODEL``: a monocular run's ``state.safetensors`` (the mini architecture), a MoGe checkpoint,
 or ``mono3r-mini`` (the shipped model's monocular branch). Held-out scenes are the first
@@ -15,6 +15,8 @@ least-squares fit in depth, the 48 scenes' AbsRel after the fit weighted by ``1 
 of the error is the fit's, on views that look at a surface centimetres away; ``--worst K`` prints
 the K views of highest AbsRel with both figures and how near their depth is. ``--seen K`` also
 scores the first K training scenes from new viewpoints: the gap is what was learnt only for the scenes seen.
+``--tokens N`` runs the branch with N tokens (the image resized to them, MoGe's resolution knob)
+instead of the pipeline's one per 14 x 14 pixels (256 at 224 x 224).
 """
 
 from __future__ import annotations
@@ -50,7 +52,8 @@ def _pooled(parts: list[dict]) -> dict:
     }
 
 
-def _worst_arg(p) -> None:
+def _extra_args(p) -> None:
+    p.add_argument("--tokens", type=int, help="tokens per image (default: one per 14 x 14 pixels, as the pipeline)")
     p.add_argument("--worst", type=int, default=0, help="also print the K held-out views of highest AbsRel")
     p.add_argument(
         "--figure",
@@ -59,14 +62,14 @@ def _worst_arg(p) -> None:
     )
 
 
-def _worst_figure(model, held, worst: list[dict], path: str) -> None:
+def _worst_figure(model, held, worst: list[dict], path: str, num_tokens: int | None) -> None:
     """Draw :func:`_worst_views`' views (the targets' least-squares depth fit) into ``path``."""
     import PIL.Image
 
     rows = []
     for w in worst:
         v = held[w["scene"]][w["view"]]
-        pred = predict_monocular(model, [v]).points[0, ..., 2].numpy().astype(np.float64)
+        pred = predict_monocular(model, [v], num_tokens).points[0, ..., 2].numpy().astype(np.float64)
         g, ok = v.depth.astype(np.float64), v.valid
         a, b = scale_shift_fit(pred, g, ok)
         fit = a * pred + b
@@ -106,13 +109,13 @@ def load(name: str):
 
 
 def main() -> None:
-    a, held, seen = heldout_models_cli(__doc__, default_scenes=48, extra=_worst_arg)
+    a, held, seen = heldout_models_cli(__doc__, default_scenes=48, extra=_extra_args)
     if a.figure and (len(a.models) != 1 or a.worst < 1):
         raise SystemExit("--figure draws the --worst K (K >= 1) views of a single MODEL")
     for name in a.models:
         model = load(name).eval()
-        rec = {"model": name}
-        per_scene = [evaluate_monocular(model, [scene]) for scene in held]
+        rec = {"model": name} | ({"tokens": a.tokens} if a.tokens else {})
+        per_scene = [evaluate_monocular(model, [scene], a.tokens) for scene in held]
         for n in sorted({min(6, a.scenes), min(12, a.scenes), a.scenes}):
             r = _pooled(per_scene[:n])
             rec[f"heldout{n}"], rec[f"heldout{n}_sky_iou"] = _r(r["absrel"]), _r(r["sky_iou"])
@@ -125,14 +128,14 @@ def main() -> None:
             if kind in kinds
         }
         if seen:
-            r = evaluate_monocular(model, seen)
+            r = evaluate_monocular(model, seen, a.tokens)
             rec[f"seen{a.seen}"], rec[f"seen{a.seen}_sky_iou"] = _r(r["absrel"]), _r(r["sky_iou"])
         print(json.dumps(rec))
         worst = _worst_views(per_scene, held, a.worst)
         for w in worst:
             print(json.dumps(w))
         if a.figure:
-            _worst_figure(model, held, worst, a.figure)
+            _worst_figure(model, held, worst, a.figure, a.tokens)
         if a.json:
             with open(a.json, "a") as f:
                 f.write(json.dumps(rec) + "\n")

@@ -242,6 +242,7 @@ def _cmd_train(args) -> int:
         refiner_anchor=args.refiner_anchor,
         local_weight=args.local_loss_weight,
         backbone_depth=args.backbone_depth,
+        num_tokens=args.num_tokens,
     )
     if args.match_weight and args.stage != "pairwise":
         raise ValueError("--match-weight applies to --stage pairwise only (it supervises its cross-attention)")
@@ -249,6 +250,12 @@ def _cmd_train(args) -> int:
         raise ValueError("--local-loss-weight applies to --stage monocular only (a term of MoGe's objective)")
     if args.backbone_depth is not None and args.stage != "monocular":
         raise ValueError("--backbone-depth applies to --stage monocular only (it grows the DINOv2 backbone)")
+    if args.num_tokens is not None:
+        if args.stage != "monocular":
+            raise ValueError("--num-tokens applies to --stage monocular only (MoGe's varying token count)")
+        lo, hi = args.num_tokens
+        if not 1 <= lo <= hi:
+            raise ValueError(f"--num-tokens {lo} {hi}: expected 1 <= LO <= HI")
     if args.new_blocks_lr_mult != 1.0 and (args.stage != "monocular" or args.backbone_depth is None):
         raise ValueError("--new-blocks-lr-mult applies to --stage monocular with --backbone-depth (the new blocks)")
 
@@ -651,6 +658,15 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_float,
         default=1.0,
         help="monocular with --backbone-depth: the new blocks' learning rate as a multiple of --lr",
+    )
+    tr.add_argument(
+        "--num-tokens",
+        type=int,
+        nargs=2,
+        metavar=("LO", "HI"),
+        help="monocular: draw each step's token count uniformly from [LO, HI] (the image resized to it, the "
+        "outputs back to the image's size), as MoGe trains with (1200, 2500); default: one token per 14 x 14 "
+        "pixels (256 at 224 x 224)",
     )
     tr.add_argument(
         "--local-loss-weight",

@@ -252,6 +252,20 @@ def test_score_pairs_scores_every_ordered_pair_once_and_evaluate_pairs_sums_it_u
     assert summary["rel_rot_median_deg"] == pytest.approx(np.median(rot[:, 2]))
 
 
+def test_predict_monocular_runs_the_branch_at_the_asked_token_count():
+    from mono3r.eval.heldout import heldout_scenes, predict_monocular
+
+    seen = []
+
+    def branch(img, num_tokens):
+        seen.append((tuple(img.shape), num_tokens))
+        return "out"
+
+    views = heldout_scenes(1, 2, size=(42, 56))[0]
+    assert predict_monocular(branch, views) == "out" and predict_monocular(branch, views, 30) == "out"
+    assert seen == [((2, 3, 42, 56), 12), ((2, 3, 42, 56), 30)]  # default: ceil(42 * 56 / 196) = 12
+
+
 def test_scale_shift_absrel_relative_fit():
     # a view staring at a surface 10 cm away, a room 4-5 m behind it; the near surface's
     # prediction is off, the room's is exact up to scale and shift

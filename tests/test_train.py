@@ -231,6 +231,36 @@ def test_monocular_stage_with_local_loss_logs_it(data, tmp_path, capsys):
     assert "--local-loss-weight applies to --stage monocular only" in capsys.readouterr().err
 
 
+def test_monocular_stage_with_varying_tokens_draws_them_and_resumes(data, tmp_path, capsys):
+    """``num_tokens = [lo, hi]``: every step's count lies in the range, is logged, is not always the
+    same, and a run resumed at step 2 draws the same counts (and losses) as one run straight."""
+    from mono3r.cli import main
+
+    def task():
+        return MonocularTask(
+            StageSpec("monocular", num_tokens=[4, 12]), load_monocular(tiny_checkpoints()["monocular"])
+        )
+
+    straight = train(task(), _pairs(data), _cfg(tmp_path / "a", 6), resume=False, progress=False)["history"]
+    tokens = [h["tokens"] for h in straight]
+    assert all(4 <= t <= 12 for t in tokens) and len(set(tokens)) > 1, tokens
+    train(task(), _pairs(data), _cfg(tmp_path / "b", 2), resume=False, progress=False)
+    torch.manual_seed(99)  # the caller's RNG must not change what the resumed run draws
+    resumed = train(task(), _pairs(data), _cfg(tmp_path / "b", 6), progress=False)["history"]
+    assert [h["tokens"] for h in resumed] == tokens
+    assert [h["loss"] for h in resumed] == [h["loss"] for h in straight]
+    # the default (one token per 14 x 14 pixels) logs no count and leaves old states' spec as it was
+    plain = MonocularTask(StageSpec("monocular"), load_monocular(tiny_checkpoints()["monocular"]))
+    history = train(plain, _pairs(data), _cfg(tmp_path / "c", 1), resume=False, progress=False)["history"]
+    assert "tokens" not in history[0]
+    assert "num_tokens" not in plain.spec.to_dict()
+    args = ["train", "--data", str(data), "--out", str(tmp_path / "r"), "--steps", "1"]
+    assert main(args + ["--stage", "pairwise", "--num-tokens", "4", "8"]) == 2
+    assert "--num-tokens applies to --stage monocular only" in capsys.readouterr().err
+    assert main(args + ["--stage", "monocular", "--num-tokens", "8", "4"]) == 2
+    assert "expected 1 <= LO <= HI" in capsys.readouterr().err
+
+
 def test_mini_configs_fit_the_size_budget():
     from mono3r.models import PairwiseNet
     from mono3r.models.monocular import MoGeV1

@@ -92,23 +92,23 @@ def sky_iou(pred_invalid: np.ndarray, gt_invalid: np.ndarray) -> float:
 
 
 @torch.no_grad()
-def predict_monocular(model, views: list[SyntheticView]):
+def predict_monocular(model, views: list[SyntheticView], num_tokens: int | None = None):
     """MoGe-architecture ``model``'s output on the views' images (``[0, 1]``, as MoGe takes them),
-    at 196 pixels per token."""
+    with ``num_tokens`` tokens (None: 196 pixels per token, as the Mono3R pipeline runs it)."""
     img = torch.stack([torch.from_numpy(v.image).permute(2, 0, 1).float() / 255 for v in views])
     h, w = img.shape[-2:]
-    return model(img, math.ceil(h * w / 196))
+    return model(img, num_tokens or math.ceil(h * w / 196))
 
 
 @torch.no_grad()
-def evaluate_monocular(model, scenes: list[list[SyntheticView]]) -> dict:
+def evaluate_monocular(model, scenes: list[list[SyntheticView]], num_tokens: int | None = None) -> dict:
     """MoGe-architecture ``model`` on every view: mean AbsRel (scale+shift), the same after the
     relatively weighted fit (``absrel_relative_fit``, :func:`scale_shift_absrel`), and sky IoU
     (over views that have sky in the truth or the prediction); ``absrel_per_view`` and
     ``absrel_relative_fit_per_view`` list both AbsRels view by view, scenes in order."""
     absrel, absrel_rel, ious = [], [], []
     for views in scenes:
-        out = predict_monocular(model, views)
+        out = predict_monocular(model, views, num_tokens)
         for k, v in enumerate(views):
             depth = out.points[k, ..., 2].numpy()
             absrel.append(scale_shift_absrel(depth, v.depth, v.valid))

@@ -167,6 +167,7 @@ def train(task: Task, dataset, cfg: TrainConfig, resume: bool = True, progress: 
                 lr = cfg.lr * lr_factor(pos.step, cfg)
                 for g in opt.param_groups:
                     g["lr"] = lr * g.get("lr_mult", 1.0)
+                task.seed, task.step = cfg.seed, pos.step
                 with torch.autocast(device.type, dtype=amp or torch.float32, enabled=amp is not None):
                     loss, parts = task.loss(v1, v2, device)
                 opt.zero_grad(set_to_none=True)

@@ -21,6 +21,7 @@ import contextlib
 import math
 from dataclasses import dataclass, fields
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -65,6 +66,7 @@ MINI_MONOCULAR = dict(
 )
 TRAINABLE = ("paper", "heads-refiner", "refiner")
 STAGES = ("pairwise", "monocular", "mono3r")
+_TOKENS_STREAM = 14  # keeps the token-count draws apart from any other (seed, step) stream
 
 
 def stage_weights(path, kind: str) -> nn.Module:
@@ -169,10 +171,21 @@ class StageSpec:
     refiner_anchor: str | None = None
     local_weight: float = 0.0  # monocular stage: weight of the multi-scale local points loss
     backbone_depth: int | None = None  # monocular stage: grow the backbone to this many blocks (train.grow)
+    # monocular stage: each step's token count drawn uniformly from [lo, hi], as MoGe trains (None: the
+    # image's own, one token per 14 x 14 pixels)
+    num_tokens: list[int] | None = None
 
     # Fields added after the first training states were written: left out of ``to_dict`` while at
     # their default, so those states (which lack them) still match and resume.
-    LATER_FIELDS = ("fusion", "refiner_width", "match_weight", "refiner_anchor", "local_weight", "backbone_depth")
+    LATER_FIELDS = (
+        "fusion",
+        "refiner_width",
+        "match_weight",
+        "refiner_anchor",
+        "local_weight",
+        "backbone_depth",
+        "num_tokens",
+    )
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -190,6 +203,10 @@ class Task:
     spec: StageSpec
     model: nn.Module
     net: nn.Module | None = None
+    # set by the training loop before each loss: the run's seed and the steps done so far, for
+    # draws that must come out the same in a resumed run as in one run straight
+    seed: int = 0
+    step: int = 0
 
     def forward(self, *args):
         return (self.net or self.model)(*args)
@@ -275,15 +292,28 @@ class MonocularTask(Task):
     def model_config(self) -> dict:
         return self.model.config
 
+    def step_tokens(self, hw: tuple[int, int]) -> int:
+        """This step's token count: with ``spec.num_tokens = [lo, hi]`` drawn uniformly from it,
+        a function of the run's seed and the step alone (so a resumed run draws what a run
+        straight would, whatever else uses a generator), the image resized to it
+        (``MoGeV1.preprocess``) and the outputs back to the image's size for the loss; otherwise
+        the image's own count, one token per 14 x 14 pixels."""
+        if self.spec.num_tokens is None:
+            return math.ceil(hw[0] * hw[1] / 196)
+        lo, hi = self.spec.num_tokens
+        return int(np.random.default_rng((self.seed, self.step, _TOKENS_STREAM)).integers(lo, hi + 1))
+
     def loss(self, v1, v2, device):
         # View 1 of each pair: over an epoch every view appears in that role anyway.
         img = (v1["img"].to(device) + 1) / 2
         depth, K, valid = (v1[k].to(device) for k in ("depthmap", "camera_intrinsics", "valid_mask"))
         gt = depth_to_points(depth, K)
-        h, w = img.shape[-2:]
-        out = self.forward(img, math.ceil(h * w / 196))
+        tokens = self.step_tokens(img.shape[-2:])
+        out = self.forward(img, tokens)
         res = moge_loss(out.points, out.mask, gt, valid, local_weight=self.spec.local_weight)
         logged = {"points": res.points.item(), "mask": res.mask.item()}
+        if self.spec.num_tokens is not None:
+            logged["tokens"] = tokens
         if res.local is not None:
             logged["local"] = res.local.item()
         return res.total, logged
