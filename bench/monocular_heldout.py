@@ -2,7 +2,7 @@
 shift, and sky IoU (Mono3R-mini's monocular targets: <= 0.12, >= 0.95).
 
     python bench/monocular_heldout.py MODEL [MODEL ...] [--scenes 48] [--seen 6] [--threads 2] \
-        [--json out.jsonl] [--worst K] [--tokens N]
+        [--json out.jsonl] [--worst K] [--tokens N [N ...]]
 
 ``MODEL``: a monocular run's ``state.safetensors`` (the mini architecture), a MoGe checkpoint,
 or ``mono3r-mini`` (the shipped model's monocular branch). Held-out scenes are the first
@@ -16,7 +16,8 @@ of the error is the fit's, on views that look at a surface centimetres away; ``-
 the K views of highest AbsRel with both figures and how near their depth is. ``--seen K`` also
 scores the first K training scenes from new viewpoints: the gap is what was learnt only for the scenes seen.
 ``--tokens N`` runs the branch with N tokens (the image resized to them, MoGe's resolution knob)
-instead of the pipeline's one per 14 x 14 pixels (256 at 224 x 224).
+instead of the pipeline's one per 14 x 14 pixels (256 at 224 x 224). Several counts score their
+average (:class:`TokenEnsemble`): a test-time measurement, not what the pipeline runs.
 """
 
 from __future__ import annotations
@@ -25,16 +26,45 @@ import json
 import math
 
 import numpy as np
+import torch
 from common import heldout_models_cli
 
 from mono3r.checkpoints.state_dict import atomic_write
 from mono3r.eval.heldout import KINDS, evaluate_monocular, predict_monocular, scale_shift_fit
 from mono3r.models import Mono3R
+from mono3r.models.monocular import MonocularOutput
 from mono3r.train.stages import stage_weights
 
 
 def _r(x: float):
     return None if math.isnan(x) else round(x, 4)  # no sky in any view: no IoU (JSON has no NaN)
+
+
+class TokenEnsemble:
+    """A MoGe-architecture ``model`` run at each of ``counts`` tokens, called as the model is
+    (``(image (B,3,H,W) in [0, 1], num_tokens)``; the count given is ignored). Per image, the depth
+    (z) at every later count is fitted to the first count's by scale and shift (least squares over
+    pixels finite in both), and the fitted depths are averaged; the mask is the mean of the
+    masks. ``points`` keeps the first count's x and y: only depth and mask are scored."""
+
+    def __init__(self, model, counts: list[int]):
+        self.model, self.counts = model, counts
+
+    def __call__(self, image: torch.Tensor, num_tokens: int) -> MonocularOutput:
+        outs = [self.model(image, n) for n in self.counts]
+        ref = outs[0].points[..., 2].double()
+        total = ref.clone()
+        for o in outs[1:]:
+            z = o.points[..., 2].double()
+            for b in range(len(z)):
+                ok = torch.isfinite(z[b]) & torch.isfinite(ref[b])
+                a = torch.stack([z[b][ok], torch.ones_like(z[b][ok])], 1)
+                scale, shift = torch.linalg.lstsq(a, ref[b][ok, None]).solution[:, 0]
+                total[b] += scale * z[b] + shift
+        points = outs[0].points.clone()
+        points[..., 2] = (total / len(outs)).to(points.dtype)
+        mask = torch.stack([o.mask for o in outs]).mean(0)
+        return MonocularOutput(points=points, mask=mask, feature=outs[0].feature)
 
 
 def _pooled(parts: list[dict]) -> dict:
@@ -53,7 +83,12 @@ def _pooled(parts: list[dict]) -> dict:
 
 
 def _extra_args(p) -> None:
-    p.add_argument("--tokens", type=int, help="tokens per image (default: one per 14 x 14 pixels, as the pipeline)")
+    p.add_argument(
+        "--tokens",
+        type=int,
+        nargs="+",
+        help="tokens per image (default: one per 14 x 14 pixels, as the pipeline); several: their average",
+    )
     p.add_argument("--worst", type=int, default=0, help="also print the K held-out views of highest AbsRel")
     p.add_argument(
         "--figure",
@@ -115,7 +150,10 @@ def main() -> None:
     for name in a.models:
         model = load(name).eval()
         rec = {"model": name} | ({"tokens": a.tokens} if a.tokens else {})
-        per_scene = [evaluate_monocular(model, [scene], a.tokens) for scene in held]
+        if a.tokens and len(a.tokens) > 1:
+            model = TokenEnsemble(model, a.tokens)
+        tokens = a.tokens[0] if a.tokens else None
+        per_scene = [evaluate_monocular(model, [scene], tokens) for scene in held]
         for n in sorted({min(6, a.scenes), min(12, a.scenes), a.scenes}):
             r = _pooled(per_scene[:n])
             rec[f"heldout{n}"], rec[f"heldout{n}_sky_iou"] = _r(r["absrel"]), _r(r["sky_iou"])
@@ -128,14 +166,14 @@ def main() -> None:
             if kind in kinds
         }
         if seen:
-            r = evaluate_monocular(model, seen, a.tokens)
+            r = evaluate_monocular(model, seen, tokens)
             rec[f"seen{a.seen}"], rec[f"seen{a.seen}_sky_iou"] = _r(r["absrel"]), _r(r["sky_iou"])
         print(json.dumps(rec))
         worst = _worst_views(per_scene, held, a.worst)
         for w in worst:
             print(json.dumps(w))
         if a.figure:
-            _worst_figure(model, held, worst, a.figure, a.tokens)
+            _worst_figure(model, held, worst, a.figure, tokens)
         if a.json:
             with open(a.json, "a") as f:
                 f.write(json.dumps(rec) + "\n")
