@@ -18,6 +18,9 @@ scores the first K training scenes from new viewpoints: the gap is what was lear
 ``--tokens N`` runs the branch with N tokens (the image resized to them, MoGe's resolution knob)
 instead of the pipeline's one per 14 x 14 pixels (256 at 224 x 224). Several counts score their
 average (:class:`TokenEnsemble`): a test-time measurement, not what the pipeline runs.
+``--flip`` scores the branch on the mirrored images (outputs mirrored back). Pinhole geometry is
+mirror-symmetric, so a gap means the branch relies on cues that are not; the renderer lights every
+scene from one fixed world direction (:func:`mono3r.data.synthetic.render_scene`).
 """
 
 from __future__ import annotations
@@ -67,6 +70,19 @@ class TokenEnsemble:
         return MonocularOutput(points=points, mask=mask, feature=outs[0].feature)
 
 
+class Flipped:
+    """``model`` on left-right mirrored images, its outputs mirrored back; called as the model is."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def __call__(self, image: torch.Tensor, num_tokens: int) -> MonocularOutput:
+        o = self.model(image.flip(-1), num_tokens)
+        points = o.points.flip(-2)
+        points[..., 0] = -points[..., 0]  # x points right: mirrored, it points left
+        return MonocularOutput(points=points, mask=o.mask.flip(-1), feature=o.feature.flip(-1))
+
+
 def _pooled(parts: list[dict]) -> dict:
     """:func:`evaluate_monocular` of consecutive scene groups as one result over all their views
     (each mean weighted by the views it averages), so no scene is scored twice."""
@@ -89,6 +105,7 @@ def _extra_args(p) -> None:
         nargs="+",
         help="tokens per image (default: one per 14 x 14 pixels, as the pipeline); several: their average",
     )
+    p.add_argument("--flip", action="store_true", help="score the branch on left-right mirrored images")
     p.add_argument("--worst", type=int, default=0, help="also print the K held-out views of highest AbsRel")
     p.add_argument(
         "--figure",
@@ -152,6 +169,9 @@ def main() -> None:
         rec = {"model": name} | ({"tokens": a.tokens} if a.tokens else {})
         if a.tokens and len(a.tokens) > 1:
             model = TokenEnsemble(model, a.tokens)
+        if a.flip:
+            rec["flipped"] = True
+            model = Flipped(model)
         tokens = a.tokens[0] if a.tokens else None
         per_scene = [evaluate_monocular(model, [scene], tokens) for scene in held]
         for n in sorted({min(6, a.scenes), min(12, a.scenes), a.scenes}):
