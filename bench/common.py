@@ -236,12 +236,20 @@ def heldout_models_cli(doc: str, default_scenes: int, extra=None):
     p.add_argument("--seen", type=int, default=6, help="training scenes of 4 views from new viewpoints")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--json", help="append one record per model (JSON lines)")
+    p.add_argument(
+        "--light",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="render the held-out scenes lit from this world direction (z up) instead of the one every "
+        "training scene is lit from, mono3r.data.synthetic.LIGHT_DIR",
+    )
     if extra is not None:
         extra(p)
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
-    held = heldout_scenes(a.scenes, 4)
+    held = heldout_scenes(a.scenes, 4, light_dir=a.light)
     seen = training_scenes(a.seen, 4) if a.seen else []
     print(f"rendered {a.scenes} held-out + {a.seen} seen scenes x 4 views in {time.perf_counter() - t0:.1f} s")
     return a, held, seen

@@ -19,8 +19,9 @@ scores the first K training scenes from new viewpoints: the gap is what was lear
 instead of the pipeline's one per 14 x 14 pixels (256 at 224 x 224). Several counts score their
 average (:class:`TokenEnsemble`): a test-time measurement, not what the pipeline runs.
 ``--flip`` scores the branch on the mirrored images (outputs mirrored back). Pinhole geometry is
-mirror-symmetric, so a gap means the branch relies on cues that are not; the renderer lights every
-scene from one fixed world direction (:func:`mono3r.data.synthetic.render_scene`).
+mirror-symmetric, so a gap means the branch relies on cues that are not, such as a layout the
+scenes share. ``--light X Y Z`` renders the held-out scenes lit from another world direction
+than the one every scene is lit from (:data:`mono3r.data.synthetic.LIGHT_DIR`).
 """
 
 from __future__ import annotations
@@ -166,7 +167,7 @@ def main() -> None:
         raise SystemExit("--figure draws the --worst K (K >= 1) views of a single MODEL")
     for name in a.models:
         model = load(name).eval()
-        rec = {"model": name} | ({"tokens": a.tokens} if a.tokens else {})
+        rec = {"model": name} | ({"tokens": a.tokens} if a.tokens else {}) | ({"light": a.light} if a.light else {})
         if a.tokens and len(a.tokens) > 1:
             model = TokenEnsemble(model, a.tokens)
         if a.flip:

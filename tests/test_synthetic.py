@@ -57,6 +57,19 @@ def test_deterministic_and_labelled():
     assert set(np.unique(flat.labels)) <= {3, 5}  # only textureless (and the table legs)
 
 
+def test_light_dir_relights_the_same_geometry():
+    from mono3r.data.synthetic import LIGHT_DIR
+
+    usual = render_scene("indoor", n_views=1, size=(32, 48), seed=7)[0]
+    same = render_scene("indoor", n_views=1, size=(32, 48), seed=7, light_dir=tuple(2 * x for x in LIGHT_DIR))[0]
+    above = render_scene("indoor", n_views=1, size=(32, 48), seed=7, light_dir=(0, 0, 1))[0]
+    assert np.array_equal(usual.image, same.image)  # only the direction counts
+    assert not np.array_equal(usual.image, above.image)
+    assert np.array_equal(usual.depth, above.depth) and np.array_equal(usual.labels, above.labels)
+    with pytest.raises(ValueError, match="light_dir"):
+        render_scene("indoor", n_views=1, size=(32, 48), seed=7, light_dir=(0, 0, 0))
+
+
 def test_dataset_round_trip_and_pairs(tmp_path):
     write_dataset(tmp_path, scenes=2, views=3, kind="object", size=(48, 64), progress=False)
     ds = PairDataset(tmp_path, resolution=(32, 32), jitter=True)

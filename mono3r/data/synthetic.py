@@ -411,6 +411,9 @@ def make_scene(kind: str, seed: int, difficulty: Difficulty | None = None):
     return geo, bounds, diff, rng
 
 
+LIGHT_DIR = (0.4, 0.3, 0.85)  # towards the light, world frame: above, to one side
+
+
 def render_scene(
     kind: str = "indoor",
     n_views: int = 4,
@@ -420,15 +423,20 @@ def render_scene(
     trajectory_kind: str | None = None,
     baseline: float | None = None,
     fov_x: float | None = None,
+    light_dir: tuple[float, float, float] | None = None,
 ) -> list[SyntheticView]:
-    """Render ``n_views`` views of a procedural ``kind`` scene ("indoor", "object", "outdoor")."""
+    """Render ``n_views`` views of a procedural ``kind`` scene ("indoor", "object", "outdoor").
+    ``light_dir``: the direction towards the light in the world frame (z up; normalised here);
+    None: :data:`LIGHT_DIR`, the one every training and evaluation scene is lit from."""
     h, w = size
     geo, bounds, diff, rng = make_scene(kind, seed, difficulty)
     traj = trajectory_kind or DEFAULT_TRAJECTORY[kind]
     poses = trajectory(traj, kind, bounds, n_views, rng, baseline)
     K = intrinsics(h, w, fov_x or DEFAULT_FOV[kind])
-    light = np.array([0.4, 0.3, 0.85])
-    light /= np.linalg.norm(light)
+    light = np.asarray(LIGHT_DIR if light_dir is None else light_dir, dtype=np.float64)
+    if light.shape != (3,) or not np.linalg.norm(light) > 0:
+        raise ValueError(f"light_dir={light_dir!r}: expected a non-zero 3-vector (world frame, z up)")
+    light = light / np.linalg.norm(light)
     meta = {
         "kind": kind,
         "seed": seed,

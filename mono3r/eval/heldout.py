@@ -31,13 +31,21 @@ KINDS = ("indoor", "object", "outdoor")
 ANGLE_BINS = ((0, 10), (10, 30), (30, 60), (60, 180))  # degrees of true relative rotation, [lo, hi)
 
 
-def heldout_scenes(n: int, n_views: int, first_seed: int = EVAL.start, kinds=KINDS, size=(224, 224)):
-    """``n`` scenes of ``n_views`` views, seeds ``first_seed ..`` (all in the eval range), kinds cycled."""
+def heldout_scenes(n: int, n_views: int, first_seed: int = EVAL.start, kinds=KINDS, size=(224, 224), light_dir=None):
+    """``n`` scenes of ``n_views`` views, seeds ``first_seed ..`` (all in the eval range), kinds
+    cycled; ``light_dir`` as :func:`~mono3r.data.synthetic.render_scene` (None: the usual light)."""
     seeds = range(first_seed, first_seed + n)
     if n and (seeds[0] not in EVAL or seeds[-1] not in EVAL):
         raise ValueError(f"seeds {seeds[0]}..{seeds[-1]} leave the eval range [{EVAL.start}, {EVAL.stop})")
     return [
-        render_scene(kinds[k % len(kinds)], n_views=n_views, size=size, seed=s, difficulty=random_difficulty(s))
+        render_scene(
+            kinds[k % len(kinds)],
+            n_views=n_views,
+            size=size,
+            seed=s,
+            difficulty=random_difficulty(s),
+            light_dir=light_dir,
+        )
         for k, s in enumerate(seeds)
     ]
 
