@@ -243,6 +243,7 @@ def _cmd_train(args) -> int:
         local_weight=args.local_loss_weight,
         backbone_depth=args.backbone_depth,
         num_tokens=args.num_tokens,
+        flip_prob=args.flip_prob,
     )
     if args.match_weight and args.stage != "pairwise":
         raise ValueError("--match-weight applies to --stage pairwise only (it supervises its cross-attention)")
@@ -256,6 +257,10 @@ def _cmd_train(args) -> int:
         lo, hi = args.num_tokens
         if not 1 <= lo <= hi:
             raise ValueError(f"--num-tokens {lo} {hi}: expected 1 <= LO <= HI")
+    if args.flip_prob and args.stage != "monocular":
+        raise ValueError("--flip-prob applies to --stage monocular only (it mirrors the single images)")
+    if not 0 <= args.flip_prob <= 1:
+        raise ValueError(f"--flip-prob {args.flip_prob}: expected a probability in [0, 1]")
     if args.new_blocks_lr_mult != 1.0 and (args.stage != "monocular" or args.backbone_depth is None):
         raise ValueError("--new-blocks-lr-mult applies to --stage monocular with --backbone-depth (the new blocks)")
 
@@ -667,6 +672,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="monocular: draw each step's token count uniformly from [LO, HI] (the image resized to it, the "
         "outputs back to the image's size), as MoGe trains with (1200, 2500); default: one token per 14 x 14 "
         "pixels (256 at 224 x 224)",
+    )
+    tr.add_argument(
+        "--flip-prob",
+        type=float,
+        default=0.0,
+        help="monocular: mirror each training image left-right with this probability (image, points and "
+        "mask together; 0: never, as the shipped branch trained)",
     )
     tr.add_argument(
         "--local-loss-weight",

@@ -261,6 +261,40 @@ def test_monocular_stage_with_varying_tokens_draws_them_and_resumes(data, tmp_pa
     assert "expected 1 <= LO <= HI" in capsys.readouterr().err
 
 
+def test_monocular_mirror_matches_a_mirrored_camera(capsys, tmp_path, data):
+    """``flip_prob``: a mirrored image's target is what a mirrored camera (``cx -> W - cx``, pixel
+    centres at ``u + 0.5``) sees of the mirrored depth; the draws depend on the seed and step only."""
+    from mono3r.cli import main
+    from mono3r.geometry.pointmaps import depth_to_points
+
+    g = torch.Generator().manual_seed(0)
+    img, depth = torch.rand(6, 3, 8, 10, generator=g), 1 + torch.rand(6, 8, 10, generator=g)
+    valid = torch.rand(6, 8, 10, generator=g) > 0.2
+    K = torch.tensor([[9.0, 0, 4.2], [0, 9.0, 3.7], [0, 0, 1]]).expand(6, 3, 3)
+    task = MonocularTask(StageSpec("monocular", flip_prob=1.0), load_monocular(tiny_checkpoints()["monocular"]))
+    i2, g2, v2 = task.mirror(img, depth_to_points(depth, K), valid)
+    K_mirrored = K.clone()
+    K_mirrored[:, 0, 2] = 10 - K[:, 0, 2]
+    assert torch.allclose(g2, depth_to_points(depth.flip(-1), K_mirrored), atol=1e-6)
+    assert torch.equal(i2, img.flip(-1)) and torch.equal(v2, valid.flip(-1))
+    half = MonocularTask(StageSpec("monocular", flip_prob=0.5), task.model)
+    draws = []
+    for step in range(4):
+        half.step = step
+        i3 = half.mirror(img, depth_to_points(depth, K), valid)[0]
+        flipped = [torch.equal(i3[b], img[b].flip(-1)) for b in range(6)]
+        assert all(f or torch.equal(i3[b], img[b]) for b, f in enumerate(flipped))
+        assert torch.equal(half.mirror(img, depth_to_points(depth, K), valid)[0], i3)  # same step, same draw
+        draws += flipped
+    assert 0 < sum(draws) < len(draws)
+    assert "flip_prob" not in StageSpec("monocular").to_dict()  # old states resume
+    args = ["train", "--data", str(data), "--out", str(tmp_path / "r"), "--steps", "1"]
+    assert main(args + ["--stage", "pairwise", "--flip-prob", "0.5"]) == 2
+    assert "--flip-prob applies to --stage monocular only" in capsys.readouterr().err
+    assert main(args + ["--stage", "monocular", "--flip-prob", "1.5"]) == 2
+    assert "expected a probability in [0, 1]" in capsys.readouterr().err
+
+
 def test_mini_configs_fit_the_size_budget():
     from mono3r.models import PairwiseNet
     from mono3r.models.monocular import MoGeV1

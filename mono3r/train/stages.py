@@ -66,7 +66,8 @@ MINI_MONOCULAR = dict(
 )
 TRAINABLE = ("paper", "heads-refiner", "refiner")
 STAGES = ("pairwise", "monocular", "mono3r")
-_TOKENS_STREAM = 14  # keeps the token-count draws apart from any other (seed, step) stream
+# keep each augmentation's draws apart from the others' (seed, step) streams
+_TOKENS_STREAM, _FLIP_STREAM = 14, 15
 
 
 def stage_weights(path, kind: str) -> nn.Module:
@@ -174,6 +175,7 @@ class StageSpec:
     # monocular stage: each step's token count drawn uniformly from [lo, hi], as MoGe trains (None: the
     # image's own, one token per 14 x 14 pixels)
     num_tokens: list[int] | None = None
+    flip_prob: float = 0.0  # monocular stage: each image mirrored left-right with this probability
 
     # Fields added after the first training states were written: left out of ``to_dict`` while at
     # their default, so those states (which lack them) still match and resume.
@@ -185,6 +187,7 @@ class StageSpec:
         "local_weight",
         "backbone_depth",
         "num_tokens",
+        "flip_prob",
     )
 
     def to_dict(self) -> dict:
@@ -292,6 +295,22 @@ class MonocularTask(Task):
     def model_config(self) -> dict:
         return self.model.config
 
+    def mirror(self, img: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor):
+        """Mirror each image left-right with probability ``spec.flip_prob`` (a function of the
+        run's seed and step, as :meth:`step_tokens`): ``img (B,3,H,W)``, camera-frame ``gt
+        (B,H,W,3)`` (mirrored, its x negated: the points a mirrored camera sees, whatever the
+        intrinsics), ``valid (B,H,W)``. The synthetic outdoor scenes are laid out one way round
+        (runs/README.md, "Mirrored images"); mirroring keeps the branch from learning that."""
+        rng = np.random.default_rng((self.seed, self.step, _FLIP_STREAM))
+        flip = torch.from_numpy(rng.random(len(img)) < self.spec.flip_prob).to(img.device)
+        if not flip.any():
+            return img, gt, valid
+        mirrored = gt.flip(-2) * gt.new_tensor([-1.0, 1.0, 1.0])
+        img = torch.where(flip[:, None, None, None], img.flip(-1), img)
+        gt = torch.where(flip[:, None, None, None], mirrored, gt)
+        valid = torch.where(flip[:, None, None], valid.flip(-1), valid)
+        return img, gt, valid
+
     def step_tokens(self, hw: tuple[int, int]) -> int:
         """This step's token count: with ``spec.num_tokens = [lo, hi]`` drawn uniformly from it,
         a function of the run's seed and the step alone (so a resumed run draws what a run
@@ -308,6 +327,8 @@ class MonocularTask(Task):
         img = (v1["img"].to(device) + 1) / 2
         depth, K, valid = (v1[k].to(device) for k in ("depthmap", "camera_intrinsics", "valid_mask"))
         gt = depth_to_points(depth, K)
+        if self.spec.flip_prob > 0:
+            img, gt, valid = self.mirror(img, gt, valid)
         tokens = self.step_tokens(img.shape[-2:])
         out = self.forward(img, tokens)
         res = moge_loss(out.points, out.mask, gt, valid, local_weight=self.spec.local_weight)
