@@ -300,7 +300,7 @@ class MonocularTask(Task):
         run's seed and step, as :meth:`step_tokens`): ``img (B,3,H,W)``, camera-frame ``gt
         (B,H,W,3)`` (mirrored, its x negated: the points a mirrored camera sees, whatever the
         intrinsics), ``valid (B,H,W)``. The synthetic outdoor scenes are laid out one way round
-        (runs/README.md, "Mirrored images"); mirroring keeps the branch from learning that."""
+        (runs/README.md, "Mirrored images"); mirrored, they show it both ways round."""
         rng = np.random.default_rng((self.seed, self.step, _FLIP_STREAM))
         flip = torch.from_numpy(rng.random(len(img)) < self.spec.flip_prob).to(img.device)
         if not flip.any():
