@@ -35,6 +35,7 @@ from common import heldout_models_cli
 
 from mono3r.checkpoints.state_dict import atomic_write
 from mono3r.eval.heldout import KINDS, evaluate_monocular, predict_monocular, scale_shift_fit
+from mono3r.geometry.pointmaps import mirror_points
 from mono3r.models import Mono3R
 from mono3r.models.monocular import MonocularOutput
 from mono3r.train.stages import stage_weights
@@ -56,17 +57,15 @@ class TokenEnsemble:
 
     def __call__(self, image: torch.Tensor, num_tokens: int) -> MonocularOutput:
         outs = [self.model(image, n) for n in self.counts]
-        ref = outs[0].points[..., 2].double()
-        total = ref.clone()
+        ref = outs[0].points[..., 2].double().numpy()
+        total = ref.copy()
         for o in outs[1:]:
-            z = o.points[..., 2].double()
+            z = o.points[..., 2].double().numpy()
             for b in range(len(z)):
-                ok = torch.isfinite(z[b]) & torch.isfinite(ref[b])
-                a = torch.stack([z[b][ok], torch.ones_like(z[b][ok])], 1)
-                scale, shift = torch.linalg.lstsq(a, ref[b][ok, None]).solution[:, 0]
+                scale, shift = scale_shift_fit(z[b], ref[b], np.isfinite(z[b]) & np.isfinite(ref[b]))
                 total[b] += scale * z[b] + shift
         points = outs[0].points.clone()
-        points[..., 2] = (total / len(outs)).to(points.dtype)
+        points[..., 2] = torch.from_numpy(total / len(outs)).to(points.dtype)
         mask = torch.stack([o.mask for o in outs]).mean(0)
         return MonocularOutput(points=points, mask=mask, feature=outs[0].feature)
 
@@ -79,9 +78,7 @@ class Flipped:
 
     def __call__(self, image: torch.Tensor, num_tokens: int) -> MonocularOutput:
         o = self.model(image.flip(-1), num_tokens)
-        points = o.points.flip(-2)
-        points[..., 0] = -points[..., 0]  # x points right: mirrored, it points left
-        return MonocularOutput(points=points, mask=o.mask.flip(-1), feature=o.feature.flip(-1))
+        return MonocularOutput(points=mirror_points(o.points), mask=o.mask.flip(-1), feature=o.feature.flip(-1))
 
 
 def _pooled(parts: list[dict]) -> dict:

@@ -254,13 +254,11 @@ def _cmd_train(args) -> int:
     if args.num_tokens is not None:
         if args.stage != "monocular":
             raise ValueError("--num-tokens applies to --stage monocular only (MoGe's varying token count)")
-        lo, hi = args.num_tokens
-        if not 1 <= lo <= hi:
+        lo, hi = args.num_tokens  # each >= 1 (parsed so)
+        if lo > hi:
             raise ValueError(f"--num-tokens {lo} {hi}: expected 1 <= LO <= HI")
     if args.flip_prob and args.stage != "monocular":
         raise ValueError("--flip-prob applies to --stage monocular only (it mirrors the single images)")
-    if not 0 <= args.flip_prob <= 1:
-        raise ValueError(f"--flip-prob {args.flip_prob}: expected a probability in [0, 1]")
     if args.new_blocks_lr_mult != 1.0 and (args.stage != "monocular" or args.backbone_depth is None):
         raise ValueError("--new-blocks-lr-mult applies to --stage monocular with --backbone-depth (the new blocks)")
 
@@ -666,7 +664,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument(
         "--num-tokens",
-        type=int,
+        type=_int_at_least(1),
         nargs=2,
         metavar=("LO", "HI"),
         help="monocular: draw each step's token count uniformly from [LO, HI] (the image resized to it, the "
@@ -675,7 +673,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument(
         "--flip-prob",
-        type=float,
+        type=_unit_float,
         default=0.0,
         help="monocular: mirror each training image left-right with this probability (image, points and "
         "mask together; 0: never, as the shipped branch trained)",

@@ -259,6 +259,9 @@ def test_monocular_stage_with_varying_tokens_draws_them_and_resumes(data, tmp_pa
     assert "--num-tokens applies to --stage monocular only" in capsys.readouterr().err
     assert main(args + ["--stage", "monocular", "--num-tokens", "8", "4"]) == 2
     assert "expected 1 <= LO <= HI" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as refused:
+        main(args + ["--stage", "monocular", "--num-tokens", "0", "4"])
+    assert refused.value.code == 2 and "--num-tokens: 0 is below the minimum 1" in capsys.readouterr().err
 
 
 def test_monocular_mirror_matches_a_mirrored_camera(capsys, tmp_path, data):
@@ -291,8 +294,10 @@ def test_monocular_mirror_matches_a_mirrored_camera(capsys, tmp_path, data):
     args = ["train", "--data", str(data), "--out", str(tmp_path / "r"), "--steps", "1"]
     assert main(args + ["--stage", "pairwise", "--flip-prob", "0.5"]) == 2
     assert "--flip-prob applies to --stage monocular only" in capsys.readouterr().err
-    assert main(args + ["--stage", "monocular", "--flip-prob", "1.5"]) == 2
-    assert "expected a probability in [0, 1]" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as refused:  # at parse time
+        main(args + ["--stage", "monocular", "--flip-prob", "1.5"])
+    assert refused.value.code == 2
+    assert "--flip-prob: '1.5': expected a number in [0, 1]" in capsys.readouterr().err
 
 
 def test_mini_configs_fit_the_size_budget():

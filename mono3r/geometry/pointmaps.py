@@ -26,6 +26,12 @@ def depth_to_points(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y, depth], dim=-1)
 
 
+def mirror_points(points: torch.Tensor) -> torch.Tensor:
+    """Camera-frame pointmap ``(..., H, W, 3)`` of the left-right mirrored image: columns reversed
+    and x negated, what a mirrored camera sees (``cx -> W - cx``), whatever the intrinsics."""
+    return points.flip(-2) * points.new_tensor([-1.0, 1.0, 1.0])
+
+
 def rotate(points: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
     """``R @ p`` for every point: ``points (..., N, 3)``, ``R (..., 3, 3)`` -> ``(..., N, 3)``.
 

@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from ..geometry.correspondences import patch_correspondences
-from ..geometry.pointmaps import depth_to_points
+from ..geometry.pointmaps import depth_to_points, mirror_points
 from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
 from ..models.fusion import FUSIONS, MonoFusionNet
 from ..models.monocular import MoGeV1
@@ -298,16 +298,15 @@ class MonocularTask(Task):
     def mirror(self, img: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor):
         """Mirror each image left-right with probability ``spec.flip_prob`` (a function of the
         run's seed and step, as :meth:`step_tokens`): ``img (B,3,H,W)``, camera-frame ``gt
-        (B,H,W,3)`` (mirrored, its x negated: the points a mirrored camera sees, whatever the
-        intrinsics), ``valid (B,H,W)``. The synthetic outdoor scenes are laid out one way round
-        (runs/README.md, "Mirrored images"); mirrored, they show it both ways round."""
+        (B,H,W,3)`` (:func:`~mono3r.geometry.pointmaps.mirror_points`), ``valid (B,H,W)``. The
+        synthetic outdoor scenes are laid out one way round (runs/README.md, "Mirrored images");
+        mirrored, they show it both ways round."""
         rng = np.random.default_rng((self.seed, self.step, _FLIP_STREAM))
         flip = torch.from_numpy(rng.random(len(img)) < self.spec.flip_prob).to(img.device)
         if not flip.any():
             return img, gt, valid
-        mirrored = gt.flip(-2) * gt.new_tensor([-1.0, 1.0, 1.0])
         img = torch.where(flip[:, None, None, None], img.flip(-1), img)
-        gt = torch.where(flip[:, None, None, None], mirrored, gt)
+        gt = torch.where(flip[:, None, None, None], mirror_points(gt), gt)
         valid = torch.where(flip[:, None, None], valid.flip(-1), valid)
         return img, gt, valid
 
