@@ -13,6 +13,8 @@ With ``--seen``, the first ``--scenes`` training scenes instead, from new viewpo
 cross-attention looks: per decoder block, the share of tokens (with a ground-truth partner in
 the other view, :func:`mono3r.geometry.patch_correspondences`) whose head-averaged attention
 peaks on that partner, over all pairs and per bin of the true angle. Chance is ``1 / tokens`` (0.005 at 224).
+A cross-view completion checkpoint (``mono3r train --stage croco``) has no pointmap heads: for it
+only the attention is scored (always), in the decoder a pairwise run from it starts with.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import json
 import numpy as np
 import torch
 
+from mono3r.checkpoints.croco import is_croco, load_croco
 from mono3r.eval.heldout import (
     ANGLE_BINS,
     heldout_scenes,
@@ -82,10 +85,17 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     scenes = (training_scenes if a.seen else heldout_scenes)(a.scenes, 4)
     for ck in a.checkpoints:
+        if is_croco(ck):
+            # cross-view completion pretraining: no pointmap heads, so no rotation; its decoder is
+            # what a pairwise run from it starts with (both views whole)
+            net = load_croco(ck).to_pairwise().eval()
+            out = {"checkpoint": ck, "croco": True}
+            attention_summary(out, [p for views in scenes for p in attention_peaks(net, views)])
+            print(json.dumps(out), flush=True)
+            continue
         model = load_model(ck)
         rot = scene_rotations(model, scenes)
         net = getattr(model, "pairwise", model)
-        peaks = [p for views in scenes for p in attention_peaks(net, views)] if a.attention else []
         out = {
             "checkpoint": ck,
             "pairs": len(rot),
@@ -94,16 +104,23 @@ def main(argv=None) -> int:
         }
         for (lo, hi), (pairs, ratio, err) in rotations_by_angle(rot).items():
             out[f"true {lo}-{hi} deg"] = {"pairs": pairs, "pred/true": round(ratio, 2), "err_median_deg": round(err, 1)}
-        if peaks:
-            angle = np.array([x[0] for x in peaks])
-            acc = np.array([x[1] for x in peaks])  # (pairs, blocks)
-            out["attention peak on partner, per block"] = [round(float(x), 3) for x in acc.mean(0)]
-            for lo, hi in ANGLE_BINS:
-                sel = (angle >= lo) & (angle < hi)
-                if sel.any():
-                    out[f"true {lo}-{hi} deg"]["attention per block"] = [round(float(x), 3) for x in acc[sel].mean(0)]
+        if a.attention:
+            attention_summary(out, [p for views in scenes for p in attention_peaks(net, views)])
         print(json.dumps(out), flush=True)
     return 0
+
+
+def attention_summary(out: dict, peaks: list[tuple[float, list[float]]]) -> None:
+    """Add :func:`attention_peaks`' shares to ``out``: per block over all pairs, and per bin of
+    the true angle."""
+    angle = np.array([x[0] for x in peaks])
+    acc = np.array([x[1] for x in peaks])  # (pairs, blocks)
+    out["attention peak on partner, per block"] = [round(float(x), 3) for x in acc.mean(0)]
+    for lo, hi in ANGLE_BINS:
+        sel = (angle >= lo) & (angle < hi)
+        if sel.any():
+            out.setdefault(f"true {lo}-{hi} deg", {"pairs": int(sel.sum())})
+            out[f"true {lo}-{hi} deg"]["attention per block"] = [round(float(x), 3) for x in acc[sel].mean(0)]
 
 
 if __name__ == "__main__":

@@ -226,7 +226,7 @@ def _cmd_train(args) -> int:
 
     from .data import DatasetMix, PairDataset, dust3r_dataset
     from .models import Mono3R
-    from .train import FusionTask, Mono3RTask, MonocularTask, PairwiseTask, StageSpec, TrainConfig, train
+    from .train import CroCoTask, FusionTask, Mono3RTask, MonocularTask, PairwiseTask, StageSpec, TrainConfig, train
     from .train.stages import stage_weights
 
     if args.fusion != "refine" and args.stage != "mono3r":
@@ -244,6 +244,7 @@ def _cmd_train(args) -> int:
         backbone_depth=args.backbone_depth,
         num_tokens=args.num_tokens,
         flip_prob=args.flip_prob,
+        mask_ratio=args.mask_ratio,
     )
     if args.match_weight and args.stage != "pairwise":
         raise ValueError("--match-weight applies to --stage pairwise only (it supervises its cross-attention)")
@@ -262,7 +263,13 @@ def _cmd_train(args) -> int:
     if args.new_blocks_lr_mult != 1.0 and (args.stage != "monocular" or args.backbone_depth is None):
         raise ValueError("--new-blocks-lr-mult applies to --stage monocular with --backbone-depth (the new blocks)")
 
-    if args.stage == "pairwise":
+    if args.mask_ratio != 0.9 and args.stage != "croco":
+        raise ValueError("--mask-ratio applies to --stage croco only (the share of view 1 it hides)")
+    if args.stage == "croco":
+        if args.train_decoder_blocks is not None or args.trainable != "paper":
+            raise ValueError("--stage croco trains its whole network: no --train-decoder-blocks / --trainable")
+        task = CroCoTask(spec, _croco_init(args.init) if args.init else None)
+    elif args.stage == "pairwise":
         task = PairwiseTask(spec, stage_weights(args.init, "pairwise") if args.init else None)
         if args.train_decoder_blocks is not None and not args.init:
             raise ValueError("--train-decoder-blocks with --stage pairwise fine-tunes a trained network: give --init")
@@ -342,6 +349,15 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _croco_init(path):
+    """A CroCo network to continue pretraining: our ``croco`` file or a croco run's state."""
+    from .checkpoints.croco import load_croco
+    from .train.stages import croco_state_weights
+    from .train.state import is_train_state
+
+    return croco_state_weights(path) if is_train_state(path) else load_croco(path)
+
+
 def _cmd_view(args) -> int:
     import webbrowser
 
@@ -390,6 +406,13 @@ def _non_negative_float(text: str) -> float:
     v = _finite_float(text)
     if v < 0:
         raise argparse.ArgumentTypeError(f"{text!r}: expected a number >= 0")
+    return v
+
+
+def _open_unit_float(text: str) -> float:
+    v = _finite_float(text)
+    if not 0 < v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number strictly between 0 and 1")
     return v
 
 
@@ -597,10 +620,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     tr = sub.add_parser(
         "train",
-        help="train a stage of Mono3R: pairwise (DUSt3R), monocular (MoGe) or mono3r (the paper's refinement)",
+        help="train a stage of Mono3R: pairwise (DUSt3R), monocular (MoGe) or mono3r (the paper's refinement); "
+        "croco: cross-view completion pretraining for the pairwise stage",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    tr.add_argument("--stage", choices=["pairwise", "monocular", "mono3r"], required=True, help="what to train")
+    tr.add_argument(
+        "--stage",
+        choices=["croco", "pairwise", "monocular", "mono3r"],
+        required=True,
+        help="what to train (croco: the pairwise network's encoder and first decoder pretrained by cross-view "
+        "completion; a pairwise run then starts from it with --init)",
+    )
     tr.add_argument(
         "--data", required=True, action="append", help="dataset root, optionally DIR:WEIGHT; repeat to mix datasets"
     )
@@ -670,6 +700,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="monocular: draw each step's token count uniformly from [LO, HI] (the image resized to it, the "
         "outputs back to the image's size), as MoGe trains with (1200, 2500); default: one token per 14 x 14 "
         "pixels (256 at 224 x 224)",
+    )
+    tr.add_argument(
+        "--mask-ratio",
+        type=_open_unit_float,
+        default=0.9,
+        help="croco: share of view 1's patches hidden from the encoder (CroCo's 0.9)",
     )
     tr.add_argument(
         "--flip-prob",

@@ -146,6 +146,12 @@ def load_pairwise(path, device: str | torch.device = "cpu") -> PairwiseNet:
         cfg, state = read_official_pth(path)
     else:
         kind, config, state = read_ours(path)
+        if kind == "croco":
+            raise CheckpointError(
+                path,
+                "this file holds a cross-view completion (croco) network: pretraining, without pointmap "
+                "heads; start a pairwise run from it (mono3r train --stage pairwise --init FILE)",
+            )
         if kind != "pairwise":
             raise CheckpointError(path, f"this file holds a {kind!r} model, not a pairwise network")
         cfg = config_from_kwargs(path, config)

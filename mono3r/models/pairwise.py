@@ -212,6 +212,21 @@ class PairwisePatchEmbed(PatchEmbed):
         return tokens, pos
 
 
+def encode_tokens(
+    blocks: nn.ModuleList, norm: nn.Module, x: torch.Tensor, pos: torch.Tensor, cfg: PairwiseConfig
+) -> torch.Tensor:
+    """The ViT encoder on patch tokens ``x (B, N, C_enc)`` at grid positions ``pos (B, N, 2)``:
+    all of an image's tokens, or any subset of them (CroCo encodes the visible tokens of a
+    masked image, :class:`~mono3r.models.croco.CroCoNet`); RoPE makes the order irrelevant.
+    Returns ``(B, N, C_enc)`` after the final norm."""
+    x = x.float()  # the residual stream is float32 whatever the weights (half_precision_)
+    rope = rope_table(pos, cfg.enc_embed_dim // cfg.enc_num_heads, cfg.rope_base)
+    rope = rope.to(weight_dtype(blocks[0].attn.qkv))
+    for blk in blocks:
+        x = blk(x, rope)
+    return norm(x)
+
+
 class LinearHead(nn.Module):
     """Per-token linear map to ``4 * p * p`` values, pixel-shuffled to ``(B, 4, H, W)``."""
 
@@ -300,12 +315,8 @@ class PairwiseNet(nn.Module):
             transposed = self._transposed(true_shape, h, w)
             transposed = transposed if bool(transposed.any()) else None
         x, pos = self.patch_embed(img, transposed)
-        x = x.float()  # the residual stream is float32 whatever the weights (half_precision_)
-        hd = self.cfg.enc_embed_dim // self.cfg.enc_num_heads
-        rope = rope_table(pos, hd, self.cfg.rope_base).to(weight_dtype(self.enc_blocks[0].attn.qkv))
-        for blk in self.enc_blocks:
-            x = blk(x, rope)
-        return PairwiseEncoding(self.enc_norm(x), pos, true_shape, (h, w), transposed)
+        x = encode_tokens(self.enc_blocks, self.enc_norm, x, pos, self.cfg)
+        return PairwiseEncoding(x, pos, true_shape, (h, w), transposed)
 
     @staticmethod
     def _transposed(true_shape: torch.Tensor, h: int, w: int) -> torch.Tensor:

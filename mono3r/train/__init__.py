@@ -1,10 +1,20 @@
-"""Training: the paper's losses, the three Mono3R-mini stages and the training loop."""
+"""Training: the paper's losses, the Mono3R-mini stages (and CroCo pretraining) and the training loop."""
 
 from .loop import TrainConfig, train
 from .losses import LossOutput, moge_loss, mono3r_loss, pair_loss, refine_loss
-from .stages import MINI_MONOCULAR, MINI_PAIRWISE, FusionTask, Mono3RTask, MonocularTask, PairwiseTask, StageSpec
+from .stages import (
+    MINI_MONOCULAR,
+    MINI_PAIRWISE,
+    CroCoTask,
+    FusionTask,
+    Mono3RTask,
+    MonocularTask,
+    PairwiseTask,
+    StageSpec,
+)
 
 __all__ = [
+    "CroCoTask",
     "FusionTask",
     "LossOutput",
     "MINI_MONOCULAR",

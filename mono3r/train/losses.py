@@ -250,3 +250,19 @@ def attention_match_loss(
     with torch.no_grad():
         acc = ((p.argmax(-1) == target) & matched).sum() / matched.sum().clamp_min(1)
     return loss, acc
+
+
+# ---------------------------------------------------------------------- cross-view completion (CroCo)
+def completion_loss(pred: torch.Tensor, target: torch.Tensor, masks: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """CroCo's pretraining loss: mean squared error on the hidden patches only.
+
+    ``pred, target (B, N, D)`` per-patch pixels (:func:`~mono3r.models.croco.patchify` of the
+    image), ``masks (B, N)`` True where hidden. Each target patch is first normalised by its own
+    mean and standard deviation (CroCo's ``norm_pix_loss``), so flat and textured patches weigh
+    alike and the loss does not depend on the image's normalisation.
+    """
+    t = target.float()
+    t = (t - t.mean(-1, keepdim=True)) / (t.var(-1, keepdim=True) + eps).sqrt()
+    err = (pred.float() - t).square().mean(-1)
+    m = masks.to(err.dtype)
+    return (err * m).sum() / m.sum().clamp_min(1)

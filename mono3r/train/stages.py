@@ -4,6 +4,9 @@
   DUSt3R's confidence-aware loss; from random init (all parameters), or fine-tuning a trained
   one (``init`` given, ``train_decoder_blocks = k``: the last k decoder blocks of each view and
   the heads, which is ``dust3r-mini``'s fair baseline of the ``mono3r`` stage).
+- ``croco``: cross-view completion pretraining of the pairwise network's encoder and first
+  decoder (:class:`~mono3r.models.croco.CroCoNet`, :func:`~mono3r.train.losses.completion_loss`),
+  where upstream DUSt3R's training starts; ``pairwise`` with ``init`` a CroCo run continues it.
 - ``monocular``: a MoGe-v1-architecture model with a small DINOv2 backbone and MoGe's objective
   (:func:`~mono3r.train.losses.moge_loss`); view 1 of each pair is a training image.
 - ``mono3r``: the paper's stage. Monocular branch frozen; trained: the last ``k`` decoder blocks
@@ -28,10 +31,11 @@ from torch import nn
 from ..geometry.correspondences import patch_correspondences
 from ..geometry.pointmaps import depth_to_points, mirror_points
 from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
+from ..models.croco import CroCoNet, patchify, random_masks
 from ..models.fusion import FUSIONS, MonoFusionNet
 from ..models.monocular import MoGeV1
 from ..models.pairwise import PairwiseConfig, cross_attention_scores
-from .losses import attention_match_loss, moge_loss, mono3r_loss, pair_loss, refine_loss
+from .losses import attention_match_loss, completion_loss, moge_loss, mono3r_loss, pair_loss, refine_loss
 
 # Mono3R-mini's architectures (sized for a 2-core CPU; see docs/model_card.md).
 MINI_PAIRWISE = PairwiseConfig(
@@ -65,9 +69,9 @@ MINI_MONOCULAR = dict(
     last_conv_size=1,
 )
 TRAINABLE = ("paper", "heads-refiner", "refiner")
-STAGES = ("pairwise", "monocular", "mono3r")
+STAGES = ("croco", "pairwise", "monocular", "mono3r")
 # keep each augmentation's draws apart from the others' (seed, step) streams
-_TOKENS_STREAM, _FLIP_STREAM = 14, 15
+_TOKENS_STREAM, _FLIP_STREAM, _MASK_STREAM = 14, 15, 16
 
 
 def stage_weights(path, kind: str) -> nn.Module:
@@ -76,17 +80,37 @@ def stage_weights(path, kind: str) -> nn.Module:
     of a run of that stage: the architecture its header records, else the mini one; its
     optimizer and position are ignored)."""
     from ..checkpoints import load_monocular, load_pairwise
+    from ..checkpoints.croco import is_croco, load_croco
     from .state import is_train_state, load_state_weights, state_model_config
 
     if kind not in ("pairwise", "monocular"):
         raise ValueError(f"kind {kind!r}: expected 'pairwise' or 'monocular'")
     if not is_train_state(path):
+        if kind == "pairwise" and is_croco(path):  # pretraining: its encoder and decoder, new heads
+            return load_croco(path).to_pairwise()
         return load_pairwise(path) if kind == "pairwise" else load_monocular(path)
     if kind == "pairwise":
+        config = state_model_config(path)
+        if config is not None and config.get("kind") == "croco":
+            return croco_state_weights(path, config).to_pairwise()
         model = PairwiseNet(MINI_PAIRWISE)
     else:  # monocular states record their config (a grown backbone); older ones are all mini
         model = MoGeV1(**(state_model_config(path) or MINI_MONOCULAR))
     return load_state_weights(path, model)
+
+
+def croco_state_weights(path, config: dict | None = None) -> CroCoNet:
+    """The :class:`CroCoNet` of a ``croco`` run's training state (``config``: its recorded model
+    config, read from ``path`` when not given)."""
+    from ..checkpoints.dust3r import config_from_kwargs
+    from ..checkpoints.errors import CheckpointError
+    from .state import load_state_weights, state_model_config
+
+    config = state_model_config(path) if config is None else config
+    if config is None or config.get("kind") != "croco":
+        raise CheckpointError(path, "not the training state of a croco run")
+    croco = CroCoNet(config_from_kwargs(path, {k: v for k, v in config.items() if k != "kind"}))
+    return load_state_weights(path, croco)
 
 
 def gt_in_view1_frame(view1: dict, view2: dict) -> tuple[torch.Tensor, torch.Tensor]:
@@ -176,6 +200,7 @@ class StageSpec:
     # image's own, one token per 14 x 14 pixels)
     num_tokens: list[int] | None = None
     flip_prob: float = 0.0  # monocular stage: each image mirrored left-right with this probability
+    mask_ratio: float = 0.9  # croco stage: share of view 1's patches hidden (CroCo's 0.9)
 
     # Fields added after the first training states were written: left out of ``to_dict`` while at
     # their default, so those states (which lack them) still match and resume.
@@ -188,6 +213,7 @@ class StageSpec:
         "backbone_depth",
         "num_tokens",
         "flip_prob",
+        "mask_ratio",
     )
 
     def to_dict(self) -> dict:
@@ -275,6 +301,37 @@ class PairwiseTask(Task):
         from ..checkpoints.dust3r import save_pairwise
 
         save_pairwise(self.model, path)
+
+
+class CroCoTask(Task):
+    """Cross-view completion: view 1 of each pair with ``spec.mask_ratio`` of its patches hidden
+    (a draw of the run's seed and step, as :meth:`MonocularTask.step_tokens`), view 2 whole."""
+
+    def __init__(self, spec: StageSpec, init: CroCoNet | None = None):
+        if not 0 < spec.mask_ratio < 1:
+            raise ValueError(f"mask_ratio={spec.mask_ratio!r}: expected a share of patches in (0, 1)")
+        self.spec = spec
+        self.model = init if init is not None else CroCoNet(MINI_PAIRWISE)
+        self.model.requires_grad_(True)
+
+    def masks(self, batch: int, num_patches: int) -> torch.Tensor:
+        seed = int(np.random.default_rng((self.seed, self.step, _MASK_STREAM)).integers(2**62))
+        return random_masks(batch, num_patches, self.spec.mask_ratio, torch.Generator().manual_seed(seed))
+
+    def loss(self, v1, v2, device):
+        img1, img2 = v1["img"].to(device), v2["img"].to(device)
+        target = patchify(img1, self.model.cfg.patch_size)
+        masks = self.masks(len(img1), target.shape[1]).to(device)
+        loss = completion_loss(self.forward(img1, img2, masks), target, masks)
+        return loss, {"completion": loss.item()}
+
+    def model_config(self) -> dict:
+        return {"kind": "croco", **self.model.cfg.to_dict()}
+
+    def export(self, path):
+        from ..checkpoints.croco import save_croco
+
+        save_croco(self.model, path)
 
 
 class MonocularTask(Task):
