@@ -168,7 +168,10 @@ def test_croco_file_round_trip(tmp_path):
     save_croco(net, tmp_path / "c.safetensors")
     back = load_croco(tmp_path / "c.safetensors")
     assert all(torch.equal(v, back.state_dict()[k]) for k, v in net.state_dict().items())
-    from mono3r.checkpoints import save_pairwise
+    from mono3r.checkpoints import inspect_checkpoint, save_pairwise
+
+    info = inspect_checkpoint(tmp_path / "c.safetensors")
+    assert info.kind == "cross-view completion (CroCo)" and info.num_parameters == net.num_parameters()
 
     save_pairwise(net.to_pairwise(), tmp_path / "p.safetensors")
     with pytest.raises(CheckpointError, match="not a cross-view completion"):

@@ -89,6 +89,18 @@ def _describe_ours(path) -> CheckpointInfo:
     if kind == "pairwise":
         cfg = config_from_kwargs(path, config)
         return _describe_pairwise(fmt_name, _on_meta(lambda: PairwiseNet(cfg)))
+    if kind == "croco":
+        from ..models.croco import CroCoNet
+
+        cfg = config_from_kwargs(path, config)
+        net = _on_meta(lambda: CroCoNet(cfg))
+        arch = (
+            f"CroCo (cross-view completion): ViT encoder {cfg.enc_embed_dim}x{cfg.enc_depth} ({cfg.enc_num_heads} "
+            f"heads), decoder {cfg.dec_embed_dim}x{cfg.dec_depth} ({cfg.dec_num_heads} heads), patch "
+            f"{cfg.patch_size}, {cfg.pos_embed}"
+        )
+        details = {"use": "pretraining: start a pairwise run from it (mono3r train --stage pairwise --init FILE)"}
+        return CheckpointInfo(fmt_name, "cross-view completion (CroCo)", arch, net.num_parameters(), details)
     if kind == "monocular":
         if not isinstance(config, dict):
             raise CheckpointError(path, "malformed monocular header: expected {version, model_config}")
