@@ -50,7 +50,7 @@ def completion_gaps(net, scenes, ratio: float) -> list[tuple[float, float, float
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("checkpoints", nargs="+", help="croco checkpoints (mono3r train --stage croco: RUN/model.safetensors)")
+    p.add_argument("checkpoints", nargs="+", help="croco checkpoints (--stage croco: RUN/model.safetensors)")
     p.add_argument("--scenes", type=int, default=9)
     p.add_argument("--mask-ratio", type=float, default=0.9)
     p.add_argument("--threads", type=int, default=1)

@@ -25,7 +25,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .layers import EncoderBlock, layer_norm, rope_table, weight_dtype
+from .layers import layer_norm, rope_table, weight_dtype
 from .pairwise import PairwiseConfig, PairwiseNet, PairwisePatchEmbed, encode_tokens
 
 
@@ -50,17 +50,15 @@ class CroCoNet(nn.Module):
     def __init__(self, cfg: PairwiseConfig):
         super().__init__()
         self.cfg = cfg
-        self.mask_token = nn.Parameter(torch.zeros(1, 1, cfg.dec_embed_dim))
+        # PairwiseNet's blocks under its names: to_pairwise copies them across by name
+        self.mask_token = nn.Parameter(torch.empty(1, 1, cfg.dec_embed_dim).normal_(std=0.02))
         self.patch_embed = PairwisePatchEmbed(cfg.patch_size, cfg.enc_embed_dim)
-        self.enc_blocks = nn.ModuleList(
-            [EncoderBlock(cfg.enc_embed_dim, cfg.enc_num_heads, cfg.mlp_ratio) for _ in range(cfg.enc_depth)]
-        )
+        self.enc_blocks = PairwiseNet._encoder(cfg)
         self.enc_norm = layer_norm(cfg.enc_embed_dim)
         self.decoder_embed = nn.Linear(cfg.enc_embed_dim, cfg.dec_embed_dim)
         self.dec_blocks = PairwiseNet._decoder(cfg)
         self.dec_norm = layer_norm(cfg.dec_embed_dim)
         self.prediction_head = nn.Linear(cfg.dec_embed_dim, cfg.patch_size**2 * 3)
-        nn.init.normal_(self.mask_token, std=0.02)
 
     def forward(self, img1: torch.Tensor, img2: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
         """Predicted pixels ``(B, N, p * p * 3)`` of every patch of ``img1`` (the loss reads the

@@ -274,9 +274,7 @@ class PairwiseNet(nn.Module):
         # Never used at inference, but released checkpoints carry it; kept so keys match.
         self.mask_token = nn.Parameter(torch.zeros(1, 1, cfg.dec_embed_dim))
         self.patch_embed = PairwisePatchEmbed(cfg.patch_size, cfg.enc_embed_dim)
-        self.enc_blocks = nn.ModuleList(
-            [EncoderBlock(cfg.enc_embed_dim, cfg.enc_num_heads, cfg.mlp_ratio) for _ in range(cfg.enc_depth)]
-        )
+        self.enc_blocks = self._encoder(cfg)
         self.enc_norm = layer_norm(cfg.enc_embed_dim)
         self.decoder_embed = nn.Linear(cfg.enc_embed_dim, cfg.dec_embed_dim)
         self.dec_blocks = self._decoder(cfg)
@@ -284,6 +282,12 @@ class PairwiseNet(nn.Module):
         self.dec_blocks2 = self._decoder(cfg)
         self.downstream_head1 = self._head(cfg)
         self.downstream_head2 = self._head(cfg)
+
+    @staticmethod
+    def _encoder(cfg: PairwiseConfig) -> nn.ModuleList:
+        return nn.ModuleList(
+            [EncoderBlock(cfg.enc_embed_dim, cfg.enc_num_heads, cfg.mlp_ratio) for _ in range(cfg.enc_depth)]
+        )
 
     @staticmethod
     def _decoder(cfg: PairwiseConfig) -> nn.ModuleList:
