@@ -25,7 +25,7 @@ import json
 import numpy as np
 import torch
 
-from mono3r.checkpoints.croco import is_croco, load_croco
+from mono3r.checkpoints.croco import is_croco, load_croco, pairwise_from_croco
 from mono3r.eval.heldout import (
     ANGLE_BINS,
     heldout_scenes,
@@ -88,7 +88,7 @@ def main(argv=None) -> int:
         if is_croco(ck):
             # cross-view completion pretraining: no pointmap heads, so no rotation; its decoder is
             # what a pairwise run from it starts with (both views whole)
-            net = load_croco(ck).to_pairwise().eval()
+            net = pairwise_from_croco(load_croco(ck)).eval()
             out = {"checkpoint": ck, "croco": True}
             attention_summary(out, [p for views in scenes for p in attention_peaks(net, views)])
             print(json.dumps(out), flush=True)

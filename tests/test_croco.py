@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from mono3r.checkpoints import load_pairwise
-from mono3r.checkpoints.croco import load_croco, save_croco
+from mono3r.checkpoints.croco import load_croco, pairwise_from_croco, save_croco
 from mono3r.checkpoints.errors import CheckpointError
 from mono3r.data import PairDataset, write_dataset
 from mono3r.models.croco import CroCoNet, patchify, random_masks
@@ -92,9 +92,9 @@ def test_prediction_never_sees_the_hidden_pixels_but_reads_the_other_view():
         net(img1, img2, masks[:, :8])
 
 
-def test_to_pairwise_hands_over_encoder_and_both_decoders():
+def test_pairwise_from_croco_hands_over_encoder_and_both_decoders():
     croco = _net(3)
-    net = croco.to_pairwise().eval()
+    net = pairwise_from_croco(croco).eval()
     for name in ("patch_embed", "enc_blocks", "enc_norm", "decoder_embed", "dec_blocks", "dec_norm"):
         a, b = getattr(croco, name).state_dict(), getattr(net, name).state_dict()
         assert all(torch.equal(a[k], b[k]) for k in a), name
@@ -173,6 +173,6 @@ def test_croco_file_round_trip(tmp_path):
     info = inspect_checkpoint(tmp_path / "c.safetensors")
     assert info.kind == "cross-view completion (CroCo)" and info.num_parameters == net.num_parameters()
 
-    save_pairwise(net.to_pairwise(), tmp_path / "p.safetensors")
+    save_pairwise(pairwise_from_croco(net), tmp_path / "p.safetensors")
     with pytest.raises(CheckpointError, match="not a cross-view completion"):
         load_croco(tmp_path / "p.safetensors")

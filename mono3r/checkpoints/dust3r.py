@@ -62,7 +62,9 @@ def dpt_widths_from_state(path, state: dict) -> dict:
     return {"dpt_feature_dim": feature_dim, "dpt_last_dim": last_dim, "dpt_layer_dims": layer_dims}
 
 
-def _fill_dec_blocks2(state: dict) -> dict:
+def fill_dec_blocks2(state: dict) -> dict:
+    """``state`` with the second decoder's tensors (``dec_blocks2.*``) copied from the first where it
+    has none: a CroCo network's state, from which DUSt3R starts both decoders alike."""
     if any(k.startswith("dec_blocks2.") for k in state):
         return state
     state = dict(state)
@@ -74,7 +76,7 @@ def _fill_dec_blocks2(state: dict) -> dict:
 def build_pairwise(path, cfg: PairwiseConfig, state: dict) -> PairwiseNet:
     with torch.device("meta"):
         net = PairwiseNet(cfg)
-    load_strict(path, net, _fill_dec_blocks2(state))
+    load_strict(path, net, fill_dec_blocks2(state))
     return net.eval()
 
 

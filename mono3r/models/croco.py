@@ -12,8 +12,9 @@ hidden) -> decoder blocks, each attending to view 2's embedded tokens (fixed acr
 
 The modules are the pairwise network's encoder and first decoder, under the same names
 (:class:`~mono3r.models.PairwiseNet`: ``patch_embed``, ``enc_blocks``, ``enc_norm``,
-``decoder_embed``, ``dec_blocks``, ``dec_norm``, ``mask_token``), so :meth:`CroCoNet.to_pairwise`
-hands them over; DUSt3R's second decoder starts as a copy of the first.
+``decoder_embed``, ``dec_blocks``, ``dec_norm``, ``mask_token``), so
+:func:`~mono3r.checkpoints.croco.pairwise_from_croco` hands them over; DUSt3R's second decoder
+starts as a copy of the first.
 
 Conventions: images ``(B, 3, H, W)`` in ``[-1, 1]``, ``H`` and ``W`` multiples of the patch
 size; ``masks (B, N)`` bool, True where view 1's patch is hidden, the same count in every row;
@@ -50,7 +51,7 @@ class CroCoNet(nn.Module):
     def __init__(self, cfg: PairwiseConfig):
         super().__init__()
         self.cfg = cfg
-        # PairwiseNet's blocks under its names: to_pairwise copies them across by name
+        # PairwiseNet's blocks under its names: pairwise_from_croco copies them across by name
         self.mask_token = nn.Parameter(torch.empty(1, 1, cfg.dec_embed_dim).normal_(std=0.02))
         self.patch_embed = PairwisePatchEmbed(cfg.patch_size, cfg.enc_embed_dim)
         self.enc_blocks = PairwiseNet._encoder(cfg)
@@ -86,18 +87,6 @@ class CroCoNet(nn.Module):
         for blk in self.dec_blocks:
             f1 = blk(f1, ref, rope, rope)  # view 2's tokens stay the encoder's in every block
         return self.prediction_head(self.dec_norm(f1))
-
-    def to_pairwise(self) -> PairwiseNet:
-        """A DUSt3R network that starts from this one: encoder, ``decoder_embed``, ``dec_norm``,
-        ``mask_token`` and both decoders (the second a copy of the first, as DUSt3R starts) from
-        here; the heads at their random initialisation (torch's generator)."""
-        net = PairwiseNet(self.cfg)
-        state = {k: v for k, v in self.state_dict().items() if not k.startswith("prediction_head.")}
-        state |= {"dec_blocks2." + k[len("dec_blocks.") :]: v for k, v in state.items() if k.startswith("dec_blocks.")}
-        missing, unexpected = net.load_state_dict(state, strict=False)
-        if unexpected or any(not k.startswith("downstream_head") for k in missing):
-            raise RuntimeError(f"CroCo -> DUSt3R mismatch: missing {missing[:4]}, unexpected {unexpected[:4]}")
-        return net
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

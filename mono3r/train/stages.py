@@ -80,19 +80,19 @@ def stage_weights(path, kind: str) -> nn.Module:
     of a run of that stage: the architecture its header records, else the mini one; its
     optimizer and position are ignored)."""
     from ..checkpoints import load_monocular, load_pairwise
-    from ..checkpoints.croco import is_croco, load_croco
+    from ..checkpoints.croco import is_croco, load_croco, pairwise_from_croco
     from .state import is_train_state, load_state_weights, state_model_config
 
     if kind not in ("pairwise", "monocular"):
         raise ValueError(f"kind {kind!r}: expected 'pairwise' or 'monocular'")
     if not is_train_state(path):
         if kind == "pairwise" and is_croco(path):  # pretraining: its encoder and decoder, new heads
-            return load_croco(path).to_pairwise()
+            return pairwise_from_croco(load_croco(path))
         return load_pairwise(path) if kind == "pairwise" else load_monocular(path)
     if kind == "pairwise":
         config = state_model_config(path)
         if config is not None and config.get("kind") == "croco":
-            return croco_state_weights(path, config).to_pairwise()
+            return pairwise_from_croco(croco_state_weights(path, config))
         model = PairwiseNet(MINI_PAIRWISE)
     else:  # monocular states record their config (a grown backbone); older ones are all mini
         model = MoGeV1(**(state_model_config(path) or MINI_MONOCULAR))
