@@ -245,6 +245,7 @@ def _cmd_train(args) -> int:
         num_tokens=args.num_tokens,
         flip_prob=args.flip_prob,
         mask_ratio=args.mask_ratio,
+        turn_prob=args.turn_pairs,
     )
     if args.match_weight and args.stage != "pairwise":
         raise ValueError("--match-weight applies to --stage pairwise only (it supervises its cross-attention)")
@@ -258,6 +259,8 @@ def _cmd_train(args) -> int:
         lo, hi = args.num_tokens  # each >= 1 (parsed so)
         if lo > hi:
             raise ValueError(f"--num-tokens {lo} {hi}: expected 1 <= LO <= HI")
+    if args.turn_pairs and args.stage != "pairwise":
+        raise ValueError("--turn-pairs applies to --stage pairwise only (it replaces view 2 of training pairs)")
     if args.flip_prob and args.stage != "monocular":
         raise ValueError("--flip-prob applies to --stage monocular only (it mirrors the single images)")
     if args.new_blocks_lr_mult != 1.0 and (args.stage != "monocular" or args.backbone_depth is None):
@@ -706,6 +709,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=_open_unit_float,
         default=0.9,
         help="croco: share of view 1's patches hidden from the encoder (CroCo's 0.9)",
+    )
+    tr.add_argument(
+        "--turn-pairs",
+        type=_unit_float,
+        default=0.0,
+        help="pairwise: share of pairs whose view 2 is replaced by view 1 seen by its camera turned in "
+        "place (pan up to 35, tilt 15, roll 5 deg; a homography with exact ground truth and no "
+        "parallax, mono3r.data.turned); 0: the data's pairs alone",
     )
     tr.add_argument(
         "--flip-prob",

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..data.turned import random_turns, turn_views
 from ..geometry.correspondences import patch_correspondences
 from ..geometry.pointmaps import depth_to_points, mirror_points
 from ..models import Mono3R, PairwiseNet, Refiner, RefinerConfig
@@ -71,7 +72,7 @@ MINI_MONOCULAR = dict(
 TRAINABLE = ("paper", "heads-refiner", "refiner")
 STAGES = ("croco", "pairwise", "monocular", "mono3r")
 # keep each augmentation's draws apart from the others' (seed, step) streams
-_TOKENS_STREAM, _FLIP_STREAM, _MASK_STREAM = 14, 15, 16
+_TOKENS_STREAM, _FLIP_STREAM, _MASK_STREAM, _TURN_STREAM = 14, 15, 16, 17
 
 
 def stage_weights(path, kind: str) -> nn.Module:
@@ -201,6 +202,9 @@ class StageSpec:
     num_tokens: list[int] | None = None
     flip_prob: float = 0.0  # monocular stage: each image mirrored left-right with this probability
     mask_ratio: float = 0.9  # croco stage: share of view 1's patches hidden (CroCo's 0.9)
+    # pairwise stage: share of pairs whose view 2 is view 1 seen by its camera turned in place
+    # (mono3r.data.turned: exact ground truth, no parallax)
+    turn_prob: float = 0.0
 
     # Fields added after the first training states were written: left out of ``to_dict`` while at
     # their default, so those states (which lack them) still match and resume.
@@ -214,6 +218,7 @@ class StageSpec:
         "num_tokens",
         "flip_prob",
         "mask_ratio",
+        "turn_prob",
     )
 
     def to_dict(self) -> dict:
@@ -274,7 +279,33 @@ class PairwiseTask(Task):
                 m.requires_grad_(True)
         _freeze_unused_dpt_unit(self.model)
 
+    def turned_pairs(self, v1: dict, v2: dict) -> dict:
+        """``v2`` with each pair's view 2 replaced, with probability ``spec.turn_prob`` (a draw of
+        the run's seed and step, so a resumed run turns the same pairs), by view 1 seen by its
+        camera turned in place (:func:`~mono3r.data.turned.turn_views`,
+        :func:`~mono3r.data.turned.random_turns`)."""
+        rng = np.random.default_rng((self.seed, self.step, _TURN_STREAM))
+        b = len(v1["img"])
+        pick = rng.random(b) < self.spec.turn_prob
+        turns = random_turns(rng, b)
+        if not pick.any():
+            return v2
+        turned = turn_views(v1, turns)
+        sel = torch.from_numpy(pick)
+        out = {}
+        for key, new in turned.items():
+            old = v2.get(key)
+            if isinstance(new, torch.Tensor) and isinstance(old, torch.Tensor):
+                out[key] = torch.where(sel.reshape(-1, *[1] * (new.dim() - 1)), new.to(old.dtype), old)
+            elif isinstance(new, (list, tuple)):
+                out[key] = [f"{a}/turned" if k else c for a, c, k in zip(new, old, pick)]
+            else:  # labels of only one of the two batches: none for the mix
+                out[key] = None
+        return out
+
     def loss(self, v1, v2, device):
+        if self.spec.turn_prob > 0:
+            v2 = self.turned_pairs(v1, v2)
         gt1, gt2 = gt_in_view1_frame(v1, v2)
         matching = self.spec.match_weight > 0
         with cross_attention_scores(self.model) if matching else contextlib.nullcontext([]) as scores:
