@@ -153,6 +153,7 @@ def _cmd_synth(args) -> int:
             progress=not args.quiet,
             vary_difficulty=args.vary_difficulty,
             texture_mix=args.texture_mix,
+            trajectory=args.trajectory,
         )
         index = Path(args.out) / index.relative_to(tmp)
     dt = time.perf_counter() - t0
@@ -575,6 +576,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME",
         help="every scene's mix of surface textures: balanced, textureless, repetitive or rich (a hard-surface "
         "training set, e.g.); lighting etc. as --vary-difficulty draws them or default",
+    )
+    syn.add_argument(
+        "--trajectory",
+        choices=["orbit", "video", "pairs", "pan"],
+        help="every scene's camera path (default: each kind's own; pan: one centre, the camera turned in "
+        "place, pairs with pure rotation)",
     )
     syn.add_argument("--height", type=int, default=224, help="image height in pixels (default 224)")
     syn.add_argument("--width", type=int, default=224, help="image width in pixels (default 224)")

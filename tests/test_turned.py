@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -49,11 +51,11 @@ def views():
 
 def test_random_turns_are_rotations_within_their_bounds():
     R = random_turns(np.random.default_rng(0), 200, yaw_deg=30, pitch_deg=10, roll_deg=0)
-    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3, dtype=R.dtype).expand(200, 3, 3), atol=1e-12)
-    assert torch.allclose(torch.linalg.det(R), torch.ones(200, dtype=R.dtype))
-    angles = np.array([rotation_angle_deg(r.numpy()) for r in R])
+    assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(R), 1)
+    angles = np.array([rotation_angle_deg(r) for r in R])
     assert angles.max() <= np.hypot(30, 10) + 1e-9 and angles.max() > 20  # the bounds are reached, not passed
-    assert torch.allclose(R[:, 1, 0], torch.zeros(200, dtype=R.dtype), atol=1e-12)  # no roll: x keeps y = 0
+    assert np.allclose(R[:, 1, 0], 0, atol=1e-12)  # no roll: the camera's x axis keeps y = 0
 
 
 def test_identity_turn_changes_nothing(views):
@@ -70,7 +72,7 @@ def test_turned_view_sees_its_points_at_its_pixels(views):
     # the pose turned in place: same centre, rotation R on the camera side
     assert torch.allclose(t["camera_pose"][:, :3, 3], views["camera_pose"][:, :3, 3])
     rel = views["camera_pose"][:, :3, :3].double().transpose(1, 2) @ t["camera_pose"][:, :3, :3].double()
-    assert torch.allclose(rel, R, atol=1e-6)
+    assert torch.allclose(rel, torch.from_numpy(R), atol=1e-6)
     # each valid pixel's world point projects into the turned camera within a pixel of its centre
     w2c = torch.linalg.inv(t["camera_pose"].double())
     cam = torch.einsum("bij,bhwj->bhwi", w2c[:, :3, :3], t["pts3d"].double()) + w2c[:, None, None, :3, 3]
@@ -86,7 +88,7 @@ def test_turned_view_sees_its_points_at_its_pixels(views):
 
 def test_turn_back_restores_the_centre_of_the_image(views):
     R = random_turns(np.random.default_rng(2), 2, yaw_deg=10, pitch_deg=5, roll_deg=0)
-    back = turn_views(turn_views(views, R), R.transpose(1, 2))
+    back = turn_views(turn_views(views, R), R.transpose(0, 2, 1))
     ok = back["valid_mask"]
     assert ok.float().mean() > 0.5
     same = (back["pts3d"][ok] == views["pts3d"][ok]).all(-1).float().mean()
@@ -149,3 +151,22 @@ def test_cli_turn_pairs_is_for_the_pairwise_stage(tmp_path, capsys):
     with pytest.raises(SystemExit) as refused:
         main(base + ["--stage", "pairwise", "--turn-pairs", "1.5", "--out", str(tmp_path / "x")])
     assert refused.value.code == 2 and "expected a number in [0, 1]" in capsys.readouterr().err
+
+
+def test_pan_trajectory_turns_one_camera_in_place(tmp_path, capsys):
+    from mono3r.cli import main
+
+    views = render_scene("indoor", n_views=4, size=(48, 64), seed=900_004, trajectory_kind="pan")
+    centres = np.stack([v.cam2world[:3, 3] for v in views])
+    assert np.allclose(centres, centres[0])
+    angles = [rotation_angle_deg(views[0].cam2world[:3, :3].T @ v.cam2world[:3, :3]) for v in views[1:]]
+    assert all(0 < a < 40 for a in angles)
+    out = tmp_path / "pan"
+    args = ["synth", "--out", str(out), "--scenes", "2", "--views", "3", "--height", "48", "--width", "64"]
+    assert main(args + ["--trajectory", "pan", "--kind", "mixed", "--quiet"]) == 0
+    index = json.loads((out / "index.json").read_text())
+    assert [s["trajectory"] for s in index["scenes"]] == ["pan", "pan"]
+    pair = PairDataset(out, resolution=(32, 32))[0]
+    assert torch.allclose(pair[0]["camera_pose"][:3, 3], pair[1]["camera_pose"][:3, 3], atol=1e-5)
+    with pytest.raises(ValueError, match="trajectory='spin': expected one of orbit, video, pairs, pan"):
+        write_dataset(tmp_path / "x", scenes=1, views=2, trajectory="spin", progress=False)

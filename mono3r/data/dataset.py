@@ -64,17 +64,22 @@ def write_dataset(
     progress: bool = True,
     vary_difficulty: bool = False,
     texture_mix: str | None = None,
+    trajectory: str | None = None,
 ) -> Path:
     """Render and write ``scenes`` scenes of ``views`` views each (seeds ``seed .. seed +
     scenes - 1``); returns the index path. ``kind="mixed"`` cycles indoor / object / outdoor;
     ``vary_difficulty`` draws each scene's difficulty from its seed
     (:func:`~mono3r.data.synthetic.random_difficulty`) instead of the default mix;
     ``texture_mix`` (a name of :data:`~mono3r.data.synthetic.TEXTURE_MIXES`, e.g.
-    ``"textureless"``) fixes every scene's texture mix, the rest drawn or default as before."""
-    from .synthetic import TEXTURE_MIXES, Difficulty, random_difficulty
+    ``"textureless"``) fixes every scene's texture mix, the rest drawn or default as before;
+    ``trajectory`` (one of :data:`~mono3r.data.synthetic.TRAJECTORIES`) the camera path of every
+    scene (None: each kind's own)."""
+    from .synthetic import TEXTURE_MIXES, TRAJECTORIES, Difficulty, random_difficulty
 
     if texture_mix is not None and texture_mix not in TEXTURE_MIXES:
         raise ValueError(f"texture_mix={texture_mix!r}: expected one of {sorted(TEXTURE_MIXES)}")
+    if trajectory is not None and trajectory not in TRAJECTORIES:
+        raise ValueError(f"trajectory={trajectory!r}: expected one of {', '.join(TRAJECTORIES)}")
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -87,9 +92,10 @@ def write_dataset(
         if texture_mix is not None:
             diff = diff or Difficulty()
             diff.texture_mix = dict(TEXTURE_MIXES[texture_mix])
-        vs = render_scene(k, n_views=views, size=size, seed=seed + s, difficulty=diff)
+        vs = render_scene(k, n_views=views, size=size, seed=seed + s, difficulty=diff, trajectory_kind=trajectory)
         write_scene(vs, out / name)
-        index["scenes"].append({"name": name, "kind": k, "seed": seed + s, "views": views})
+        entry = {"name": name, "kind": k, "seed": seed + s, "views": views}
+        index["scenes"].append(entry | ({"trajectory": trajectory} if trajectory else {}))
     return atomic_write(out / "index.json", lambda tmp: Path(tmp).write_text(json.dumps(index, indent=2)))
 
 

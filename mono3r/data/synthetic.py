@@ -304,7 +304,9 @@ BUILDERS = {"indoor": build_indoor, "object": build_object, "outdoor": build_out
 # ------------------------------------------------------------------------------ cameras
 def trajectory(kind: str, scene: str, bounds: dict, n: int, rng, baseline: float | None = None) -> list[np.ndarray]:
     """Camera poses: ``orbit`` (around the target), ``video`` (smooth path), ``pairs`` (random
-    pairs sharing a look-at point, baseline ``baseline`` x scene scale, default 0.1)."""
+    pairs sharing a look-at point, baseline ``baseline`` x scene scale, default 0.1), ``pan`` (one
+    camera centre, the first view where the kind's usual path starts, the others it turned in
+    place by :func:`~mono3r.data.turned.random_turns`: pairs with pure rotation, no parallax)."""
     if kind == "orbit":
         target = bounds.get("target", np.zeros(3))
         r0, r1 = bounds.get("radius", (0.3 * bounds["scale"], 0.4 * bounds["scale"]))
@@ -349,9 +351,20 @@ def trajectory(kind: str, scene: str, bounds: dict, n: int, rng, baseline: float
             second = look_at(first[:3, 3] + b * offset / np.linalg.norm(offset), target)
             out += [look_at(first[:3, 3], target), second]
         return out[:n]
-    raise ValueError(f"unknown trajectory {kind!r}: expected orbit, video or pairs")
+    if kind == "pan":
+        from .turned import random_turns
+
+        first = trajectory(DEFAULT_TRAJECTORY[scene], scene, bounds, 1, rng)[0]
+        out = [first]
+        for turn in random_turns(rng, n - 1):
+            pose = first.copy()
+            pose[:3, :3] = first[:3, :3] @ turn
+            out.append(pose)
+        return out
+    raise ValueError(f"unknown trajectory {kind!r}: expected {', '.join(TRAJECTORIES)}")
 
 
+TRAJECTORIES = ("orbit", "video", "pairs", "pan")
 DEFAULT_TRAJECTORY = {"indoor": "video", "object": "orbit", "outdoor": "video"}
 DEFAULT_FOV = {"indoor": 70.0, "object": 50.0, "outdoor": 65.0}
 

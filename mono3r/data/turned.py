@@ -15,23 +15,24 @@ import torch
 import torch.nn.functional as F
 
 from ..geometry.pointmaps import pixel_grid
-from ..geometry.rotation import rotvec_to_matrix
 
 
 def random_turns(
     rng: np.random.Generator, n: int, yaw_deg: float = 35.0, pitch_deg: float = 15.0, roll_deg: float = 5.0
-) -> torch.Tensor:
+) -> np.ndarray:
     """``(n, 3, 3)`` float64 rotations ``R_y(yaw) R_x(pitch) R_z(roll)``, each angle uniform in
     ``[-max, max]`` degrees: a camera panning (about its y axis, which points down), tilting and,
     a little, rolling, as a hand-held or robot camera turns between frames."""
-    ang = np.radians(rng.uniform(-1, 1, (n, 3)) * np.array([yaw_deg, pitch_deg, roll_deg]))
-    axes = torch.eye(3, dtype=torch.float64)
-    r = [rotvec_to_matrix(axes[k] * torch.from_numpy(ang[:, k])[:, None]) for k in (1, 0, 2)]
-    return r[0] @ r[1] @ r[2]
+    yaw, pitch, roll = np.radians(rng.uniform(-1, 1, (3, n)) * np.array([yaw_deg, pitch_deg, roll_deg])[:, None])
+    c, s, one, zero = np.cos, np.sin, np.ones(n), np.zeros(n)
+    ry = np.stack([c(yaw), zero, s(yaw), zero, one, zero, -s(yaw), zero, c(yaw)], -1).reshape(n, 3, 3)
+    rx = np.stack([one, zero, zero, zero, c(pitch), -s(pitch), zero, s(pitch), c(pitch)], -1).reshape(n, 3, 3)
+    rz = np.stack([c(roll), -s(roll), zero, s(roll), c(roll), zero, zero, zero, one], -1).reshape(n, 3, 3)
+    return ry @ rx @ rz
 
 
 def turn_views(view: dict, R: torch.Tensor) -> dict:
-    """The views of a training batch seen by their cameras turned in place by ``R (B, 3, 3)``.
+    """The views of a training batch seen by their cameras turned in place by ``R (B, 3, 3)`` (a tensor or array).
 
     ``view``: a batch as :class:`~mono3r.data.dataset.ViewPairDataset` collates it (``img
     (B, 3, H, W)`` in ``[-1, 1]``, ``depthmap (B, H, W)``, ``camera_intrinsics (B, 3, 3)``,
@@ -43,7 +44,7 @@ def turn_views(view: dict, R: torch.Tensor) -> dict:
     camera). Other keys are copied."""
     img, K = view["img"], view["camera_intrinsics"].double()
     b, _, h, w = img.shape
-    R = R.to(torch.float64)
+    R = torch.as_tensor(R, dtype=torch.float64)
     if R.shape != (b, 3, 3):
         raise ValueError(f"R {tuple(R.shape)}: expected ({b}, 3, 3), one rotation per view of the batch")
     uv1 = torch.cat([pixel_grid(h, w, torch.float64), torch.ones(h, w, 1, dtype=torch.float64)], -1)
