@@ -244,12 +244,17 @@ def heldout_models_cli(doc: str, default_scenes: int, extra=None):
         help="render the held-out scenes lit from this world direction (z up) instead of the one every "
         "training scene is lit from, mono3r.data.synthetic.LIGHT_DIR",
     )
+    p.add_argument(
+        "--trajectory",
+        choices=["orbit", "video", "pairs", "pan"],
+        help="the held-out scenes' camera path (default: each kind's own; pan: the camera turned in place)",
+    )
     if extra is not None:
         extra(p)
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
-    held = heldout_scenes(a.scenes, 4, light_dir=a.light)
+    held = heldout_scenes(a.scenes, 4, light_dir=a.light, trajectory=a.trajectory)
     seen = training_scenes(a.seen, 4) if a.seen else []
     print(f"rendered {a.scenes} held-out + {a.seen} seen scenes x 4 views in {time.perf_counter() - t0:.1f} s")
     return a, held, seen

@@ -31,9 +31,18 @@ KINDS = ("indoor", "object", "outdoor")
 ANGLE_BINS = ((0, 10), (10, 30), (30, 60), (60, 180))  # degrees of true relative rotation, [lo, hi)
 
 
-def heldout_scenes(n: int, n_views: int, first_seed: int = EVAL.start, kinds=KINDS, size=(224, 224), light_dir=None):
+def heldout_scenes(
+    n: int,
+    n_views: int,
+    first_seed: int = EVAL.start,
+    kinds=KINDS,
+    size=(224, 224),
+    light_dir=None,
+    trajectory: str | None = None,
+):
     """``n`` scenes of ``n_views`` views, seeds ``first_seed ..`` (all in the eval range), kinds
-    cycled; ``light_dir`` as :func:`~mono3r.data.synthetic.render_scene` (None: the usual light)."""
+    cycled; ``light_dir`` and ``trajectory`` as :func:`~mono3r.data.synthetic.render_scene`
+    (None: the usual light, each kind's own camera path)."""
     seeds = range(first_seed, first_seed + n)
     if n and (seeds[0] not in EVAL or seeds[-1] not in EVAL):
         raise ValueError(f"seeds {seeds[0]}..{seeds[-1]} leave the eval range [{EVAL.start}, {EVAL.stop})")
@@ -45,6 +54,7 @@ def heldout_scenes(n: int, n_views: int, first_seed: int = EVAL.start, kinds=KIN
             seed=s,
             difficulty=random_difficulty(s),
             light_dir=light_dir,
+            trajectory_kind=trajectory,
         )
         for k, s in enumerate(seeds)
     ]
