@@ -258,3 +258,24 @@ def heldout_models_cli(doc: str, default_scenes: int, extra=None):
     seen = training_scenes(a.seen, 4) if a.seen else []
     print(f"rendered {a.scenes} held-out + {a.seen} seen scenes x 4 views in {time.perf_counter() - t0:.1f} s")
     return a, held, seen
+
+
+def rotation_bins(rot) -> dict:
+    """Per bin of the true angle of ``rot (P, 3)`` (:func:`mono3r.eval.heldout.relative_rotations`):
+    pairs, median predicted / true angle and median error, rounded for a JSON record."""
+    from mono3r.eval.heldout import rotations_by_angle
+
+    return {
+        f"true {lo}-{hi} deg": {"pairs": n, "pred/true": round(ratio, 2), "err_median_deg": round(err, 1)}
+        for (lo, hi), (n, ratio, err) in rotations_by_angle(rot).items()
+    }
+
+
+def emit(rec: dict, json_path: str | None) -> None:
+    """Print one JSON record and, given ``json_path``, append it there as a line."""
+    import json
+
+    print(json.dumps(rec), flush=True)
+    if json_path:
+        with open(json_path, "a") as f:
+            f.write(json.dumps(rec) + "\n")

@@ -16,13 +16,12 @@ whole rotation, 0: by none of it), median error. One JSON line per model.
 
 from __future__ import annotations
 
-import json
 import time
 
 import numpy as np
-from common import heldout_models_cli
+from common import emit, heldout_models_cli, rotation_bins
 
-from mono3r.eval.heldout import rotations_by_angle, score_pairs
+from mono3r.eval.heldout import score_pairs
 from mono3r.models import Mono3R
 from mono3r.train.stages import stage_weights
 
@@ -40,9 +39,7 @@ def summary(absrel: np.ndarray, rot: np.ndarray) -> dict:
         "rot_err_median_deg": round(float(np.median(rot[:, 2])), 2),
         "rot_within_15deg": round(float(np.mean(rot[:, 2] < 15)), 3),
     }
-    for (lo, hi), (n, ratio, err) in rotations_by_angle(rot).items():
-        out[f"true {lo}-{hi} deg"] = {"pairs": n, "pred/true": round(ratio, 2), "err_median_deg": round(err, 1)}
-    return out
+    return out | rotation_bins(rot)
 
 
 def main() -> None:
@@ -57,10 +54,7 @@ def main() -> None:
         if seen:
             rec[f"seen{a.seen}"] = summary(*score_pairs(model, seen))
         rec["seconds"] = round(time.perf_counter() - t0, 1)
-        print(json.dumps(rec), flush=True)
-        if a.json:
-            with open(a.json, "a") as f:
-                f.write(json.dumps(rec) + "\n")
+        emit(rec, a.json)
 
 
 if __name__ == "__main__":

@@ -18,13 +18,13 @@ whether it read the rotation off the border. One JSON line per model.
 from __future__ import annotations
 
 import argparse
-import json
 
 import numpy as np
 import torch
+from common import emit, rotation_bins
 
 from mono3r.data.turned import random_turns, turn_views
-from mono3r.eval.heldout import heldout_scenes, network_images, relative_rotations, rotations_by_angle
+from mono3r.eval.heldout import heldout_scenes, network_images, relative_rotations
 from mono3r.geometry.pointmaps import depth_to_world
 from mono3r.models import Mono3R
 from mono3r.multiview.inference import run_pairs
@@ -71,13 +71,8 @@ def main() -> None:
             "true_median_deg": round(float(np.median(rot[:, 0])), 1),
             "pred/true": round(float(np.median(rot[:, 1] / np.maximum(rot[:, 0], 1e-9))), 2),
             "err_median_deg": round(float(np.median(rot[:, 2])), 2),
-        }
-        for (lo, hi), (n, ratio, err) in rotations_by_angle(rot).items():
-            rec[f"true {lo}-{hi} deg"] = {"pairs": n, "pred/true": round(ratio, 2), "err_median_deg": round(err, 1)}
-        print(json.dumps(rec), flush=True)
-        if a.json:
-            with open(a.json, "a") as f:
-                f.write(json.dumps(rec) + "\n")
+        } | rotation_bins(rot)
+        emit(rec, a.json)
 
 
 if __name__ == "__main__":

@@ -14,6 +14,19 @@ import torch
 from parity_data import DATA, build
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+
+# a pairwise network small enough to train a few steps in a test (32 x 32 images, linear head)
+TINY_PAIRWISE = dict(
+    img_size=(32, 32),
+    patch_size=8,
+    enc_embed_dim=32,
+    enc_depth=2,
+    enc_num_heads=2,
+    dec_embed_dim=32,
+    dec_depth=2,
+    dec_num_heads=2,
+    head_type="linear",
+)
 PARITY = Path()  # set by pytest_sessionstart
 
 

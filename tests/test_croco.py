@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from conftest import TINY_PAIRWISE
 
 from mono3r.checkpoints import load_pairwise
 from mono3r.checkpoints.croco import load_croco, pairwise_from_croco, save_croco
@@ -16,17 +17,7 @@ from mono3r.train import CroCoTask, StageSpec, TrainConfig, train
 from mono3r.train.losses import completion_loss
 from mono3r.train.stages import stage_weights
 
-TINY = PairwiseConfig(
-    img_size=(32, 32),
-    patch_size=8,
-    enc_embed_dim=32,
-    enc_depth=2,
-    enc_num_heads=2,
-    dec_embed_dim=32,
-    dec_depth=2,
-    dec_num_heads=2,
-    head_type="linear",
-)
+TINY = PairwiseConfig(**TINY_PAIRWISE)
 
 
 @pytest.fixture(scope="module")

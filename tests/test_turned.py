@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import TINY_PAIRWISE
 
 from mono3r.data import PairDataset, write_dataset
 from mono3r.data.synthetic import render_scene
@@ -17,17 +18,7 @@ from mono3r.models import PairwiseNet
 from mono3r.models.pairwise import PairwiseConfig
 from mono3r.train import PairwiseTask, StageSpec, TrainConfig, train
 
-TINY = PairwiseConfig(
-    img_size=(32, 32),
-    patch_size=8,
-    enc_embed_dim=32,
-    enc_depth=1,
-    enc_num_heads=2,
-    dec_embed_dim=32,
-    dec_depth=1,
-    dec_num_heads=2,
-    head_type="linear",
-)
+TINY = PairwiseConfig(**TINY_PAIRWISE)
 
 
 def _batch(views) -> dict:
