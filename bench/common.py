@@ -228,6 +228,7 @@ def heldout_models_cli(doc: str, default_scenes: int, extra=None):
     script's own arguments."""
     import argparse
 
+    from mono3r.data.synthetic import TRAJECTORIES
     from mono3r.eval.heldout import heldout_scenes, training_scenes
 
     p = argparse.ArgumentParser(description=doc.split("\n")[0])
@@ -246,7 +247,7 @@ def heldout_models_cli(doc: str, default_scenes: int, extra=None):
     )
     p.add_argument(
         "--trajectory",
-        choices=["orbit", "video", "pairs", "pan"],
+        choices=TRAJECTORIES,
         help="the held-out scenes' camera path (default: each kind's own; pan: the camera turned in place)",
     )
     if extra is not None:

@@ -29,13 +29,12 @@ from mono3r.checkpoints.croco import is_croco, load_croco, pairwise_from_croco
 from mono3r.eval.heldout import (
     ANGLE_BINS,
     heldout_scenes,
-    network_images,
     rotations_by_angle,
     scene_rotations,
     training_scenes,
+    view_batch,
 )
 from mono3r.eval.metrics import rotation_angle_deg
-from mono3r.geometry.pointmaps import depth_to_world
 from mono3r.models import PairwiseNet
 from mono3r.models.pairwise import cross_attention_scores
 from mono3r.multiview import make_pairs
@@ -50,21 +49,13 @@ def attention_peaks(net: PairwiseNet, views) -> list[tuple[float, list[float]]]:
     per decoder block, the share of view i's matched tokens whose attention on view j peaks on
     their partner."""
     pairs = torch.as_tensor(make_pairs(len(views), "complete"))
-    imgs = network_images(views)
     i, j = pairs[:, 0], pairs[:, 1]
-    f64 = lambda a: torch.from_numpy(np.stack(a)).double()  # noqa: E731
-    batch = {
-        "pts3d": f64([depth_to_world(v.depth, v.K, v.cam2world) for v in views]),
-        "valid_mask": torch.from_numpy(np.stack([v.valid for v in views])),
-        "camera_pose": f64([v.cam2world for v in views]),
-        "camera_intrinsics": f64([v.K for v in views]),
-        "depthmap": f64([v.depth for v in views]),
-    }
+    batch = view_batch(views, torch.float64)
     target, matched = view_correspondences(
         {k: t[i] for k, t in batch.items()}, {k: t[j] for k, t in batch.items()}, net.cfg.patch_size
     )
     with cross_attention_scores(net) as scores:
-        net(imgs[i], imgs[j])
+        net(batch["img"][i], batch["img"][j])
     first = sorted((k, logits) for view, k, logits in scores if view == 0)
     out = []
     for p in range(len(pairs)):

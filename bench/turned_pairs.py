@@ -24,8 +24,7 @@ import torch
 from common import emit, rotation_bins
 
 from mono3r.data.turned import random_turns, turn_views
-from mono3r.eval.heldout import heldout_scenes, network_images, relative_rotations
-from mono3r.geometry.pointmaps import depth_to_world
+from mono3r.eval.heldout import heldout_scenes, relative_rotations, view_batch
 from mono3r.models import Mono3R
 from mono3r.multiview.inference import run_pairs
 from mono3r.train.stages import stage_weights
@@ -46,15 +45,7 @@ def main() -> None:
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     views = [v for scene in heldout_scenes(a.scenes, 4) for v in scene]
-    f32 = lambda x: torch.from_numpy(np.stack(x)).float()  # noqa: E731
-    batch = {
-        "img": network_images(views),
-        "depthmap": f32([v.depth for v in views]),
-        "camera_intrinsics": f32([v.K for v in views]),
-        "camera_pose": f32([v.cam2world for v in views]),
-        "pts3d": f32([depth_to_world(v.depth, v.K, v.cam2world) for v in views]),
-        "valid_mask": torch.from_numpy(np.stack([v.valid for v in views])),
-    }
+    batch = view_batch(views)
     turned = turn_views(batch, random_turns(np.random.default_rng(0), len(views)))
     for name in a.models:
         net = load(name).eval()

@@ -579,9 +579,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     syn.add_argument(
         "--trajectory",
-        choices=["orbit", "video", "pairs", "pan"],
-        help="every scene's camera path (default: each kind's own; pan: one centre, the camera turned in "
-        "place, pairs with pure rotation)",
+        metavar="NAME",
+        help="every scene's camera path: orbit, video, pairs or pan (default: each kind's own; pan: one "
+        "centre, the camera turned in place, pairs with pure rotation)",
     )
     syn.add_argument("--height", type=int, default=224, help="image height in pixels (default 224)")
     syn.add_argument("--width", type=int, default=224, help="image width in pixels (default 224)")

@@ -12,8 +12,9 @@ from conftest import TINY_PAIRWISE
 from mono3r.data import PairDataset, write_dataset
 from mono3r.data.synthetic import render_scene
 from mono3r.data.turned import random_turns, turn_views
+from mono3r.eval.heldout import view_batch
 from mono3r.eval.metrics import rotation_angle_deg
-from mono3r.geometry.pointmaps import depth_to_world, pixel_grid
+from mono3r.geometry.pointmaps import pixel_grid
 from mono3r.models import PairwiseNet
 from mono3r.models.pairwise import PairwiseConfig
 from mono3r.train import PairwiseTask, StageSpec, TrainConfig, train
@@ -21,23 +22,9 @@ from mono3r.train import PairwiseTask, StageSpec, TrainConfig, train
 TINY = PairwiseConfig(**TINY_PAIRWISE)
 
 
-def _batch(views) -> dict:
-    f32 = lambda a: torch.from_numpy(np.stack(a)).float()  # noqa: E731
-    return {
-        "img": torch.stack([torch.from_numpy(v.image).permute(2, 0, 1).float() / 127.5 - 1 for v in views]),
-        "depthmap": f32([v.depth for v in views]),
-        "camera_intrinsics": f32([v.K for v in views]),
-        "camera_pose": f32([v.cam2world for v in views]),
-        "pts3d": f32([depth_to_world(v.depth, v.K, v.cam2world) for v in views]),
-        "valid_mask": torch.from_numpy(np.stack([v.valid for v in views])),
-        "labels": torch.from_numpy(np.stack([v.labels for v in views])),
-        "instance": [f"v{k}" for k in range(len(views))],
-    }
-
-
 @pytest.fixture(scope="module")
 def views():
-    return _batch(render_scene("indoor", n_views=2, size=(48, 64), seed=900_003))
+    return view_batch(render_scene("indoor", n_views=2, size=(48, 64), seed=900_003))
 
 
 def test_random_turns_are_rotations_within_their_bounds():
@@ -161,3 +148,7 @@ def test_pan_trajectory_turns_one_camera_in_place(tmp_path, capsys):
     assert torch.allclose(pair[0]["camera_pose"][:3, 3], pair[1]["camera_pose"][:3, 3], atol=1e-5)
     with pytest.raises(ValueError, match="trajectory='spin': expected one of orbit, video, pairs, pan"):
         write_dataset(tmp_path / "x", scenes=1, views=2, trajectory="spin", progress=False)
+    capsys.readouterr()
+    assert main(["synth", "--out", str(tmp_path / "y"), "--scenes", "1", "--trajectory", "spin", "--quiet"]) == 2
+    assert "trajectory='spin': expected one of orbit, video, pairs, pan" in capsys.readouterr().err
+    assert not (tmp_path / "y").exists()  # refused before anything is written

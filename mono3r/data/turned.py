@@ -48,8 +48,7 @@ def turn_views(view: dict, R: torch.Tensor) -> dict:
     if R.shape != (b, 3, 3):
         raise ValueError(f"R {tuple(R.shape)}: expected ({b}, 3, 3), one rotation per view of the batch")
     uv1 = torch.cat([pixel_grid(h, w, torch.float64), torch.ones(h, w, 1, dtype=torch.float64)], -1)
-    rays = torch.einsum("bij,bjk,hwk->bhwi", R, torch.linalg.inv(K), uv1)  # turned pixel -> original camera ray
-    src = torch.einsum("bij,bhwj->bhwi", K, rays)
+    src = torch.einsum("bij,hwj->bhwi", K @ R @ torch.linalg.inv(K), uv1)  # turned pixel -> original pixel
     ahead = src[..., 2] > 1e-9
     src = src[..., :2] / src[..., 2:].clamp(min=1e-9)
     grid = torch.stack([src[..., 0] / w * 2 - 1, src[..., 1] / h * 2 - 1], -1)

@@ -22,6 +22,7 @@ import torch
 
 from ..data.splits import EVAL
 from ..data.synthetic import SyntheticView, random_difficulty, render_scene
+from ..geometry.pointmaps import depth_to_world
 from ..geometry.sim3 import umeyama
 from ..multiview import global_align, make_pairs, run_pairs
 from ..multiview.align import PairPredictions
@@ -148,6 +149,22 @@ def evaluate_monocular(model, scenes: list[list[SyntheticView]], num_tokens: int
 def network_images(views: list[SyntheticView]) -> torch.Tensor:
     """The views' images as the networks take them: ``(V, 3, H, W)`` in ``[-1, 1]``."""
     return torch.stack([torch.from_numpy(v.image).permute(2, 0, 1).float() / 127.5 - 1 for v in views])
+
+
+def view_batch(views: list[SyntheticView], dtype: torch.dtype = torch.float32) -> dict:
+    """The views as one batch in the training layout (:class:`~mono3r.data.dataset.ViewPairDataset`
+    collated): ``img`` (:func:`network_images`), ``depthmap``, ``camera_intrinsics``,
+    ``camera_pose`` (cam2world), ``pts3d`` (world) in ``dtype``, ``valid_mask``, ``labels``."""
+    stack = lambda a: torch.from_numpy(np.stack(a)).to(dtype)  # noqa: E731
+    return {
+        "img": network_images(views),
+        "depthmap": stack([v.depth for v in views]),
+        "camera_intrinsics": stack([v.K for v in views]),
+        "camera_pose": stack([v.cam2world for v in views]),
+        "pts3d": stack([depth_to_world(v.depth, v.K, v.cam2world) for v in views]),
+        "valid_mask": torch.from_numpy(np.stack([v.valid for v in views])),
+        "labels": torch.from_numpy(np.stack([v.labels for v in views])),
+    }
 
 
 @torch.no_grad()
