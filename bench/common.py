@@ -221,15 +221,18 @@ def rel_l2(a: torch.Tensor, b: torch.Tensor) -> float:
     return ((a.float() - b.float()).norm() / b.float().norm()).item()
 
 
-def heldout_models_cli(doc: str, default_scenes: int, extra=None):
+def heldout_models_cli(doc: str, default_scenes: int, extra=None, sequences: bool = False):
     """Arguments and scenes of the held-out scripts (``monocular_heldout``, ``pairwise_heldout``):
     ``(args, held-out scenes, seen scenes)``, 4 views each, from the eval split and, for
     ``--seen``, the first training scenes from new viewpoints. ``extra(parser)`` adds a
-    script's own arguments."""
+    script's own arguments. With ``sequences``, ``--sequences K ...`` scores the 10-view
+    sequences K of the held-out benchmark (``mono3r eval --benchmark synthetic-heldout``)
+    instead of the 4-view scenes."""
     import argparse
 
-    from mono3r.data.synthetic import TRAJECTORIES
-    from mono3r.eval.heldout import heldout_scenes, training_scenes
+    from mono3r.data.synthetic import TRAJECTORIES, render_scene
+    from mono3r.eval.benchmarks import HELDOUT_SEQUENCES, heldout_sequence
+    from mono3r.eval.heldout import KINDS, heldout_scenes, training_scenes
 
     p = argparse.ArgumentParser(description=doc.split("\n")[0])
     p.add_argument("models", nargs="+")
@@ -250,14 +253,38 @@ def heldout_models_cli(doc: str, default_scenes: int, extra=None):
         choices=TRAJECTORIES,
         help="the held-out scenes' camera path (default: each kind's own; pan: the camera turned in place)",
     )
+    p.add_argument(
+        "--baseline",
+        type=float,
+        help="with --trajectory pairs or pan: camera spacing as a fraction of the scene's scale (pan: each "
+        "turned camera also moves this far)",
+    )
+    p.add_argument("--kinds", nargs="+", choices=KINDS, default=KINDS, help="held-out scenes of these kinds, in turn")
+    if sequences:
+        p.add_argument(
+            "--sequences",
+            type=int,
+            nargs="+",
+            metavar="K",
+            choices=range(HELDOUT_SEQUENCES),
+            help="instead of the 4-view scenes: these 10-view sequences of the held-out benchmark (0: the first; "
+            "indoor ones are 0, 3, 6, ...)",
+        )
     if extra is not None:
         extra(p)
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     t0 = time.perf_counter()
-    held = heldout_scenes(a.scenes, 4, light_dir=a.light, trajectory=a.trajectory)
+    if getattr(a, "sequences", None):
+        specs = [heldout_sequence(k) for k in a.sequences]
+        held = [render_scene(kind, n_views=10, seed=seed, difficulty=diff) for _, kind, seed, diff in specs]
+        what = f"{len(held)} benchmark sequences x 10 views"
+    else:
+        kinds = tuple(a.kinds)
+        held = heldout_scenes(a.scenes, 4, kinds=kinds, light_dir=a.light, trajectory=a.trajectory, baseline=a.baseline)
+        what = f"{a.scenes} held-out scenes x 4 views"
     seen = training_scenes(a.seen, 4) if a.seen else []
-    print(f"rendered {a.scenes} held-out + {a.seen} seen scenes x 4 views in {time.perf_counter() - t0:.1f} s")
+    print(f"rendered {what} + {a.seen} seen scenes x 4 views in {time.perf_counter() - t0:.1f} s")
     return a, held, seen
 
 

@@ -154,6 +154,7 @@ def _cmd_synth(args) -> int:
             vary_difficulty=args.vary_difficulty,
             texture_mix=args.texture_mix,
             trajectory=args.trajectory,
+            baseline=args.baseline,
         )
         index = Path(args.out) / index.relative_to(tmp)
     dt = time.perf_counter() - t0
@@ -582,6 +583,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME",
         help="every scene's camera path: orbit, video, pairs or pan (default: each kind's own; pan: one "
         "centre, the camera turned in place, pairs with pure rotation)",
+    )
+    syn.add_argument(
+        "--baseline",
+        type=float,
+        metavar="B",
+        help="with --trajectory pairs or pan: how far the cameras are apart, as a fraction of the scene's scale "
+        "(pairs: default 0.1; pan: default 0, pure rotation, B > 0 moves each turned camera by B)",
     )
     syn.add_argument("--height", type=int, default=224, help="image height in pixels (default 224)")
     syn.add_argument("--width", type=int, default=224, help="image width in pixels (default 224)")

@@ -11,7 +11,8 @@ from conftest import parity_file, tiny_checkpoint_args
 
 from mono3r.data import write_dataset
 from mono3r.data.splits import EVAL
-from mono3r.eval.benchmarks import HELDOUT_FIRST_SEED, HELDOUT_SEQUENCES, load_synthetic_heldout
+from mono3r.data.synthetic import render_scene
+from mono3r.eval.benchmarks import HELDOUT_FIRST_SEED, HELDOUT_SEQUENCES, heldout_sequence, load_synthetic_heldout
 from mono3r.eval.metrics import pose_metrics, region_depth_metrics
 
 
@@ -58,6 +59,13 @@ def test_heldout_benchmark_is_fixed_and_in_the_eval_split():
     again = load_synthetic_heldout(n_frames=2, size=(32, 32), n_sequences=1)[0].frames[0].load()
     assert np.array_equal(frame["image"], again["image"]) and frame["labels"].shape == (32, 32)
     assert (frame["labels"] == 3).mean() > 0.3  # dominated by textureless surfaces
+    # the benches render a sequence from the same description the benchmark reads
+    name, kind, seed, diff = heldout_sequence(0)
+    assert name == names[0] and seed == HELDOUT_FIRST_SEED and kind == "indoor"
+    view = render_scene(kind, n_views=2, size=(32, 32), seed=seed, difficulty=diff)[0]
+    assert np.array_equal(view.image, frame["image"])
+    with pytest.raises(ValueError, match=f"held-out sequence {HELDOUT_SEQUENCES}: expected 0 <= k <"):
+        heldout_sequence(HELDOUT_SEQUENCES)
 
 
 def test_eval_names_baselines_and_runs_colmap(tmp_path):

@@ -152,3 +152,32 @@ def test_pan_trajectory_turns_one_camera_in_place(tmp_path, capsys):
     assert main(["synth", "--out", str(tmp_path / "y"), "--scenes", "1", "--trajectory", "spin", "--quiet"]) == 2
     assert "trajectory='spin': expected one of orbit, video, pairs, pan" in capsys.readouterr().err
     assert not (tmp_path / "y").exists()  # refused before anything is written
+
+
+def test_pan_with_a_baseline_moves_the_turned_cameras_by_it(tmp_path, capsys):
+    from mono3r.cli import main
+    from mono3r.data.synthetic import make_scene
+
+    pure = render_scene("indoor", n_views=4, size=(48, 64), seed=900_004, trajectory_kind="pan")
+    moved = render_scene("indoor", n_views=4, size=(48, 64), seed=900_004, trajectory_kind="pan", baseline=0.05)
+    scale = make_scene("indoor", 900_004)[1]["scale"]
+    first = moved[0].cam2world
+    assert np.allclose(first, pure[0].cam2world)
+    for a, b in zip(pure[1:], moved[1:], strict=True):
+        # the same turns as the pure pan; the centre moved by baseline x scale, mostly sideways
+        assert np.allclose(a.cam2world[:3, :3], b.cam2world[:3, :3])
+        step = b.cam2world[:3, 3] - first[:3, 3]
+        assert np.linalg.norm(step) == pytest.approx(0.05 * scale)
+        assert abs(step[2]) < np.linalg.norm(step[:2])
+    # a zero baseline draws nothing more: the pure pan of earlier datasets, bit for bit
+    zero = render_scene("indoor", n_views=4, size=(48, 64), seed=900_004, trajectory_kind="pan", baseline=0.0)
+    assert all(np.array_equal(a.cam2world, z.cam2world) for a, z in zip(pure, zero, strict=True))
+
+    out = tmp_path / "moved"
+    args = ["synth", "--out", str(out), "--scenes", "1", "--views", "2", "--height", "48", "--width", "64", "--quiet"]
+    assert main(args + ["--trajectory", "pan", "--baseline", "0.1"]) == 0
+    assert json.loads((out / "index.json").read_text())["scenes"][0]["baseline"] == 0.1
+    capsys.readouterr()
+    assert main(["synth", "--out", str(tmp_path / "z"), "--baseline", "0.1", "--quiet"]) == 2
+    assert "baseline=0.1: expected a number >= 0 with trajectory 'pairs' or 'pan'" in capsys.readouterr().err
+    assert not (tmp_path / "z").exists()

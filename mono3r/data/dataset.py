@@ -65,6 +65,7 @@ def write_dataset(
     vary_difficulty: bool = False,
     texture_mix: str | None = None,
     trajectory: str | None = None,
+    baseline: float | None = None,
 ) -> Path:
     """Render and write ``scenes`` scenes of ``views`` views each (seeds ``seed .. seed +
     scenes - 1``); returns the index path. ``kind="mixed"`` cycles indoor / object / outdoor;
@@ -73,13 +74,18 @@ def write_dataset(
     ``texture_mix`` (a name of :data:`~mono3r.data.synthetic.TEXTURE_MIXES`, e.g.
     ``"textureless"``) fixes every scene's texture mix, the rest drawn or default as before;
     ``trajectory`` (one of :data:`~mono3r.data.synthetic.TRAJECTORIES`) the camera path of every
-    scene (None: each kind's own)."""
+    scene (None: each kind's own); ``baseline`` the camera spacing of the ``pairs`` and ``pan``
+    paths, in units of the scene's scale (see :func:`~mono3r.data.synthetic.trajectory`)."""
     from .synthetic import TEXTURE_MIXES, TRAJECTORIES, Difficulty, random_difficulty
 
     if texture_mix is not None and texture_mix not in TEXTURE_MIXES:
         raise ValueError(f"texture_mix={texture_mix!r}: expected one of {sorted(TEXTURE_MIXES)}")
     if trajectory is not None and trajectory not in TRAJECTORIES:
         raise ValueError(f"trajectory={trajectory!r}: expected one of {', '.join(TRAJECTORIES)}")
+    if baseline is not None and (trajectory not in ("pairs", "pan") or not baseline >= 0):
+        raise ValueError(
+            f"baseline={baseline!r}: expected a number >= 0 with trajectory 'pairs' or 'pan' (got {trajectory!r})"
+        )
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -92,10 +98,13 @@ def write_dataset(
         if texture_mix is not None:
             diff = diff or Difficulty()
             diff.texture_mix = dict(TEXTURE_MIXES[texture_mix])
-        vs = render_scene(k, n_views=views, size=size, seed=seed + s, difficulty=diff, trajectory_kind=trajectory)
+        vs = render_scene(
+            k, n_views=views, size=size, seed=seed + s, difficulty=diff, trajectory_kind=trajectory, baseline=baseline
+        )
         write_scene(vs, out / name)
         entry = {"name": name, "kind": k, "seed": seed + s, "views": views}
-        index["scenes"].append(entry | ({"trajectory": trajectory} if trajectory else {}))
+        entry |= {"trajectory": trajectory} if trajectory else {}
+        index["scenes"].append(entry | ({"baseline": baseline} if baseline is not None else {}))
     return atomic_write(out / "index.json", lambda tmp: Path(tmp).write_text(json.dumps(index, indent=2)))
 
 

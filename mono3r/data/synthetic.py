@@ -304,9 +304,11 @@ BUILDERS = {"indoor": build_indoor, "object": build_object, "outdoor": build_out
 # ------------------------------------------------------------------------------ cameras
 def trajectory(kind: str, scene: str, bounds: dict, n: int, rng, baseline: float | None = None) -> list[np.ndarray]:
     """Camera poses: ``orbit`` (around the target), ``video`` (smooth path), ``pairs`` (random
-    pairs sharing a look-at point, baseline ``baseline`` x scene scale, default 0.1), ``pan`` (one
-    camera centre, the first view where the kind's usual path starts, the others it turned in
-    place by :func:`~mono3r.data.turned.random_turns`: pairs with pure rotation, no parallax)."""
+    pairs sharing a look-at point, baseline ``baseline`` x scene scale, default 0.1), ``pan`` (the
+    first view where the kind's usual path starts, the others it turned in place by
+    :func:`~mono3r.data.turned.random_turns`: pairs with pure rotation, no parallax; with a
+    ``baseline`` b > 0 each turned view's centre also moves by b x scene scale in a random
+    direction, mostly horizontal: a rotation with a little parallax)."""
     if kind == "orbit":
         target = bounds.get("target", np.zeros(3))
         r0, r1 = bounds.get("radius", (0.3 * bounds["scale"], 0.4 * bounds["scale"]))
@@ -359,6 +361,10 @@ def trajectory(kind: str, scene: str, bounds: dict, n: int, rng, baseline: float
         for turn in random_turns(rng, n - 1):
             pose = first.copy()
             pose[:3, :3] = first[:3, :3] @ turn
+            if baseline:  # drawn only then, so the pure pans of earlier datasets stay as rendered
+                offset = rng.normal(0, 1, 3)
+                offset[2] *= 0.2
+                pose[:3, 3] += baseline * bounds["scale"] * offset / np.linalg.norm(offset)
             out.append(pose)
         return out
     raise ValueError(f"unknown trajectory {kind!r}: expected {', '.join(TRAJECTORIES)}")

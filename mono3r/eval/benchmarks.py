@@ -555,21 +555,29 @@ def load_synthetic_heldout(
     root=None, n_frames: int = 10, size=(224, 224), n_sequences: int | None = None
 ) -> list[Sequence]:
     """``--benchmark synthetic-heldout`` (``root`` unused): see :data:`HELDOUT_SEQUENCES`."""
-    from ..data.synthetic import Difficulty, random_difficulty
-
     out = []
     for k in range(n_sequences or HELDOUT_SEQUENCES):
-        seed = HELDOUT_FIRST_SEED + k
-        kind = ("indoor", "object", "outdoor")[k % 3]
-        dominated = HELDOUT_DOMINATED.get(k % 6)
-        if dominated is not None:
-            label, mix = dominated
-            diff = Difficulty(texture_mix=mix, thin_structures=1)
-        else:
-            label, diff = "mixed", random_difficulty(seed)
-        name = f"{k:02d}-{kind}-{label}"
+        name, kind, seed, diff = heldout_sequence(k)
         out.append(_synthetic_sequence(name, kind, n_frames, size, seed, diff, min_depth=HELDOUT_MIN_DEPTH))
     return out
+
+
+def heldout_sequence(k: int):
+    """Sequence ``k`` of the held-out benchmark: ``(name, kind, seed, difficulty)``, what
+    :func:`~mono3r.data.synthetic.render_scene` renders it from."""
+    from ..data.synthetic import Difficulty, random_difficulty
+
+    if not 0 <= k < HELDOUT_SEQUENCES:
+        raise ValueError(f"held-out sequence {k}: expected 0 <= k < {HELDOUT_SEQUENCES}")
+    seed = HELDOUT_FIRST_SEED + k
+    kind = ("indoor", "object", "outdoor")[k % 3]
+    dominated = HELDOUT_DOMINATED.get(k % 6)
+    if dominated is not None:
+        label, mix = dominated
+        diff = Difficulty(texture_mix=mix, thin_structures=1)
+    else:
+        label, diff = "mixed", random_difficulty(seed)
+    return f"{k:02d}-{kind}-{label}", kind, seed, diff
 
 
 LOADERS = {

@@ -40,9 +40,10 @@ def heldout_scenes(
     size=(224, 224),
     light_dir=None,
     trajectory: str | None = None,
+    baseline: float | None = None,
 ):
     """``n`` scenes of ``n_views`` views, seeds ``first_seed ..`` (all in the eval range), kinds
-    cycled; ``light_dir`` and ``trajectory`` as :func:`~mono3r.data.synthetic.render_scene`
+    cycled; ``light_dir``, ``trajectory`` and ``baseline`` as :func:`~mono3r.data.synthetic.render_scene`
     (None: the usual light, each kind's own camera path)."""
     seeds = range(first_seed, first_seed + n)
     if n and (seeds[0] not in EVAL or seeds[-1] not in EVAL):
@@ -56,6 +57,7 @@ def heldout_scenes(
             difficulty=random_difficulty(s),
             light_dir=light_dir,
             trajectory_kind=trajectory,
+            baseline=baseline,
         )
         for k, s in enumerate(seeds)
     ]
