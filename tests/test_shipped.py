@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 import mono3r.checkpoints.registry as registry
 from mono3r.checkpoints import CheckpointError, load_monocular, load_pairwise
-from mono3r.checkpoints.state_dict import read_safetensors, save_ours
+from mono3r.checkpoints.state_dict import ours_recipe, read_safetensors, save_ours
 from mono3r.cli import main
 from mono3r.data.splits import EVAL, TRAIN, check_seeds
 from mono3r.data.synthetic import render_scene
@@ -170,6 +170,47 @@ def test_ship_keeps_the_baseline_the_same_network_under_a_new_model(fake_weights
     deeper = Mono3R.pretrained().monocular
     assert len(deeper.backbone.blocks) == depth + 2
     assert deeper.config["intermediate_layers"] != newer.intermediate_layers
+
+
+def test_swap_pairwise_makes_a_continued_baseline_the_models_pairwise_branch(fake_weights, tmp_path):
+    from mono3r.train.ship import main as ship_main
+
+    folder, model = fake_weights
+    save_ours(
+        folder / "dust3r-mini.safetensors",
+        model.pairwise,
+        "pairwise",
+        model.pairwise.cfg.to_dict(),
+        {"name": "dust3r-mini", "stages": {"pairwise": {"steps": 5}}},
+        torch.float16,
+        {"name": "mono3r-mini", "prefix": "pairwise."},
+    )
+    net = load_pairwise("dust3r-mini")
+    with torch.no_grad():  # the continuation changed the encoder too, which the mono3r stage froze
+        net.enc_norm.weight.add_(0.25)
+    runs = []
+    for k in range(2):
+        run = tmp_path / f"stretch{k}"
+        run.mkdir()
+        info = {"position": {"step": 10, "epoch": 0, "batch": 10}, "stage": {"stage": "pairwise"}}
+        (run / "run.json").write_text(json.dumps(info | {"batch_size": 2, "world_size": 1}))
+        (run / "log.jsonl").write_text(json.dumps({"step": 10, "loss": 0.5, "time_s": 60.0}) + "\n")
+        runs += ["--swap-pairwise", str(run)]
+    with pytest.raises(FileNotFoundError, match="stretch1: no state.safetensors or model.safetensors"):
+        ship_main([*runs, "--out", str(folder)])
+    save_ours(tmp_path / "stretch1" / "model.safetensors", net, "pairwise", net.cfg.to_dict())
+    assert ship_main([*runs, "--out", str(folder)]) == 0
+    shipped, baseline = Mono3R.pretrained(), load_pairwise("dust3r-mini")
+    for k, v in net.state_dict().items():
+        assert torch.equal(shipped.pairwise.state_dict()[k], v.half().float()), k
+        assert torch.equal(baseline.state_dict()[k], v.half().float()), k
+    # the monocular branch and the refiner stay; both recipes record the stretches
+    assert torch.equal(shipped.refiner.delta_head[-1].weight, model.refiner.delta_head[-1].weight.half().float())
+    recipe = ours_recipe(folder / "mono3r-mini.safetensors")
+    assert recipe["steps"] == 123 and recipe["stages"]["pairwise_continued"]["steps"] == 20
+    assert "refiner trained against an earlier pairwise branch" in recipe["pairwise_swapped_in"]
+    base = ours_recipe(folder / "dust3r-mini.safetensors")
+    assert base["stages"]["pairwise"] == {"steps": 5} and len(base["stages"]["continued"]["stretches"]) == 2
 
 
 def test_untrained_refiner_is_labelled_pairwise_only(scene_dir):
@@ -336,8 +377,11 @@ def test_the_shipped_files_load_and_fit_the_budget():
     baseline = load_pairwise("dust3r-mini")
     assert baseline.cfg == model.pairwise.cfg
     differs = [k for k, v in baseline.state_dict().items() if not torch.equal(v, model.pairwise.state_dict()[k])]
-    frozen = ("enc_", "patch_embed", "decoder_embed", *(f"dec_blocks{v}.{k}." for v in ("", "2") for k in (0, 1)))
-    assert differs and not [k for k in differs if k.startswith(frozen)]  # both fine-tuned from one pretraining
+    if "pairwise_swapped_in" in ours_recipe(files["mono3r-mini"]):
+        assert not differs  # the continued dust3r-mini is the model's pairwise branch (model card)
+    else:
+        frozen = ("enc_", "patch_embed", "decoder_embed", *(f"dec_blocks{v}.{k}." for v in ("", "2") for k in (0, 1)))
+        assert differs and not [k for k in differs if k.startswith(frozen)]  # both fine-tuned from one pretraining
 
 
 def test_the_shipped_refiner_reshapes_views_without_moving_them():

@@ -9,6 +9,13 @@
 differ from mono3r-mini's pairwise branch (the frozen encoder and first decoder blocks are
 shared), so both fit the package budget; a digest of the shared tensors in its header makes
 loading it against another mono3r-mini fail loudly.
+
+    python -m mono3r.train.ship --swap-pairwise RUN [--swap-pairwise RUN ...] [--out mono3r/weights]
+
+continues the shipped models instead: the last ``RUN``'s pairwise network (runs in order, each
+``--init`` from the previous one, the first from the shipped ``dust3r-mini``) becomes both
+``dust3r-mini`` and ``mono3r-mini``'s pairwise branch; the monocular branch and the refiner
+stay, and the recipe records the stretches.
 """
 
 from __future__ import annotations
@@ -145,8 +152,69 @@ def ship(
     return result
 
 
+def swap_pairwise(runs, out=WEIGHTS_DIR) -> dict:
+    """Put the last of ``runs``' pairwise network (``state.safetensors``, else ``model.safetensors``)
+    into the shipped models in ``out``: as ``dust3r-mini``, and as ``mono3r-mini``'s pairwise
+    branch beside its monocular branch and refiner, which trained against an earlier pairwise
+    branch (the recipe says so). ``runs`` continue the shipped ``dust3r-mini`` in order."""
+    from ..checkpoints.mono3r import save_mono3r
+    from ..checkpoints.state_dict import ours_recipe
+    from ..models import Mono3R
+    from .stages import stage_weights
+
+    out, runs = Path(out), [Path(r) for r in _runs(runs)]
+    last = runs[-1]
+    state = next((f for f in (last / "state.safetensors", last / "model.safetensors") if f.is_file()), None)
+    if state is None:
+        raise FileNotFoundError(f"{last}: no state.safetensors or model.safetensors to swap in")
+    net = stage_weights(state, "pairwise").eval()
+    model = Mono3R.load(out / "mono3r-mini.safetensors")
+    if net.cfg.to_dict() != model.pairwise.cfg.to_dict():
+        raise ValueError(f"{state}: its pairwise config differs from mono3r-mini's pairwise branch")
+    recipe = ours_recipe(out / "mono3r-mini.safetensors") or {}
+    before = (ours_recipe(out / "dust3r-mini.safetensors") or {}).get("stages", {})
+    continued = stage_summary(runs)
+    base_recipe = {
+        "name": "dust3r-mini",
+        "fair_baseline_of": "mono3r-mini: the same pairwise network, without the monocular branch and refinement",
+        "stages": before | {"continued": continued},
+    }
+    recipe.setdefault("stages", {})["pairwise_continued"] = continued
+    recipe["pairwise_swapped_in"] = (
+        f"the pairwise branch is {state}'s, dust3r-mini continued for {continued['steps']} steps on the "
+        "pairwise stage alone; the refiner trained against an earlier pairwise branch"
+    )
+    model.pairwise.load_state_dict(net.state_dict())
+    save_mono3r(model, out / "mono3r-mini.safetensors", recipe=recipe, dtype=torch.float16)
+    save_ours(
+        out / "dust3r-mini.safetensors",
+        net,
+        "pairwise",
+        net.cfg.to_dict(),
+        recipe=base_recipe,
+        dtype=torch.float16,
+        base={"name": "mono3r-mini", "prefix": "pairwise."},
+    )
+    return {"mono3r-mini": recipe, "dust3r-mini": base_recipe}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    if argv is None:
+        import sys
+
+        argv = sys.argv[1:]
+    if "--swap-pairwise" in argv:
+        q = argparse.ArgumentParser(description="continue the shipped models' pairwise network")
+        q.add_argument("--swap-pairwise", required=True, action="append", help="repeat for stretches, in order")
+        q.add_argument("--out", default=str(WEIGHTS_DIR))
+        b = q.parse_args(argv)
+        res = swap_pairwise(b.swap_pairwise, b.out)
+        for name in res:
+            f = Path(b.out) / f"{name}.safetensors"
+            print(f"{f}: {f.stat().st_size / 1e6:.1f} MB")
+        print(json.dumps(res, indent=1))
+        return 0
     p.add_argument(
         "--pairwise-run", required=True, action="append", help="repeat for stretches, each --init from the last"
     )
