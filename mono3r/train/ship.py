@@ -114,10 +114,7 @@ def ship(
     if swap_monocular:
         from .stages import stage_weights
 
-        last = Path(runs["monocular"][-1])
-        state = next((f for f in (last / "state.safetensors", last / "model.safetensors") if f.is_file()), None)
-        if state is None:
-            raise FileNotFoundError(f"{last}: no state.safetensors or model.safetensors to swap in")
+        state = _run_weights(Path(runs["monocular"][-1]))
         # the module itself, not its tensors: a grown backbone (train.grow) has other shapes
         model.monocular = stage_weights(state, "monocular").requires_grad_(False).eval()
         recipe["monocular_swapped_in"] = (
@@ -139,15 +136,7 @@ def ship(
     save_mono3r(model, out / "mono3r-mini.safetensors", recipe=recipe, dtype=torch.float16)
     result = {"mono3r-mini": recipe}
     if net is not None:
-        save_ours(
-            baseline,
-            net,
-            "pairwise",
-            net.cfg.to_dict(),
-            recipe=base_recipe,
-            dtype=torch.float16,
-            base={"name": "mono3r-mini", "prefix": "pairwise."},
-        )
+        _save_baseline(baseline, net, base_recipe)
         result["dust3r-mini"] = base_recipe
     return result
 
@@ -163,10 +152,7 @@ def swap_pairwise(runs, out=WEIGHTS_DIR) -> dict:
     from .stages import stage_weights
 
     out, runs = Path(out), [Path(r) for r in _runs(runs)]
-    last = runs[-1]
-    state = next((f for f in (last / "state.safetensors", last / "model.safetensors") if f.is_file()), None)
-    if state is None:
-        raise FileNotFoundError(f"{last}: no state.safetensors or model.safetensors to swap in")
+    state = _run_weights(runs[-1])
     net = stage_weights(state, "pairwise").eval()
     model = Mono3R.load(out / "mono3r-mini.safetensors")
     if net.cfg.to_dict() != model.pairwise.cfg.to_dict():
@@ -186,16 +172,22 @@ def swap_pairwise(runs, out=WEIGHTS_DIR) -> dict:
     )
     model.pairwise.load_state_dict(net.state_dict())
     save_mono3r(model, out / "mono3r-mini.safetensors", recipe=recipe, dtype=torch.float16)
-    save_ours(
-        out / "dust3r-mini.safetensors",
-        net,
-        "pairwise",
-        net.cfg.to_dict(),
-        recipe=base_recipe,
-        dtype=torch.float16,
-        base={"name": "mono3r-mini", "prefix": "pairwise."},
-    )
+    _save_baseline(out / "dust3r-mini.safetensors", net, base_recipe)
     return {"mono3r-mini": recipe, "dust3r-mini": base_recipe}
+
+
+def _save_baseline(path: Path, net, recipe: dict) -> None:
+    """``dust3r-mini`` in float16, as the tensors that differ from mono3r-mini's pairwise branch."""
+    base = {"name": "mono3r-mini", "prefix": "pairwise."}
+    save_ours(path, net, "pairwise", net.cfg.to_dict(), recipe=recipe, dtype=torch.float16, base=base)
+
+
+def _run_weights(run: Path) -> Path:
+    """A run folder's weights: its ``state.safetensors``, else its ``model.safetensors``."""
+    found = next((f for f in (run / "state.safetensors", run / "model.safetensors") if f.is_file()), None)
+    if found is None:
+        raise FileNotFoundError(f"{run}: no state.safetensors or model.safetensors to swap in")
+    return found
 
 
 def main(argv=None) -> int:
