@@ -192,26 +192,9 @@ def _run_weights(run: Path) -> Path:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    if argv is None:
-        import sys
-
-        argv = sys.argv[1:]
-    if "--swap-pairwise" in argv:
-        q = argparse.ArgumentParser(description="continue the shipped models' pairwise network")
-        q.add_argument("--swap-pairwise", required=True, action="append", help="repeat for stretches, in order")
-        q.add_argument("--out", default=str(WEIGHTS_DIR))
-        b = q.parse_args(argv)
-        res = swap_pairwise(b.swap_pairwise, b.out)
-        for name in res:
-            f = Path(b.out) / f"{name}.safetensors"
-            print(f"{f}: {f.stat().st_size / 1e6:.1f} MB")
-        print(json.dumps(res, indent=1))
-        return 0
-    p.add_argument(
-        "--pairwise-run", required=True, action="append", help="repeat for stretches, each --init from the last"
-    )
-    p.add_argument("--monocular-run", required=True, action="append", help="repeat as --pairwise-run")
-    p.add_argument("--mono3r-run", required=True, action="append", help="repeat as --pairwise-run")
+    p.add_argument("--pairwise-run", action="append", help="repeat for stretches, each --init from the last")
+    p.add_argument("--monocular-run", action="append", help="repeat as --pairwise-run")
+    p.add_argument("--mono3r-run", action="append", help="repeat as --pairwise-run")
     p.add_argument("--dust3r-run")
     p.add_argument("--data", default="", help="one line describing the training data")
     p.add_argument("--hardware", default="", help="one line describing where and in what precision it trained")
@@ -221,8 +204,27 @@ def main(argv=None) -> int:
         action="store_true",
         help="use the last --monocular-run's branch (state.safetensors) instead of the one the mono3r run trained with",
     )
+    p.add_argument(
+        "--swap-pairwise",
+        action="append",
+        metavar="RUN",
+        help="instead of the runs above: continue the shipped dust3r-mini with these runs, in order, and put the "
+        "last one's network into both shipped models",
+    )
     a = p.parse_args(argv)
-    res = ship(a.pairwise_run, a.monocular_run, a.mono3r_run, a.dust3r_run, a.out, a.data, a.hardware, a.swap_monocular)
+    stage_runs = {"--pairwise-run": a.pairwise_run, "--monocular-run": a.monocular_run, "--mono3r-run": a.mono3r_run}
+    if a.swap_pairwise:
+        given = [flag for flag, runs in stage_runs.items() if runs] + ["--dust3r-run"] * bool(a.dust3r_run)
+        if given or a.swap_monocular:
+            p.error(f"--swap-pairwise keeps the shipped runs: leave out {', '.join(given) or '--swap-monocular'}")
+        res = swap_pairwise(a.swap_pairwise, a.out)
+    else:
+        missing = [flag for flag, runs in stage_runs.items() if not runs]
+        if missing:
+            p.error(f"the following arguments are required: {', '.join(missing)} (or --swap-pairwise)")
+        res = ship(
+            a.pairwise_run, a.monocular_run, a.mono3r_run, a.dust3r_run, a.out, a.data, a.hardware, a.swap_monocular
+        )
     for name in res:
         f = Path(a.out) / f"{name}.safetensors"
         print(f"{f}: {f.stat().st_size / 1e6:.1f} MB")
